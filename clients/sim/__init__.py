@@ -1,0 +1,1 @@
+"""robosuite simulator side: environment construction, seeding and scripted experts."""

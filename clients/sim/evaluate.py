@@ -1,0 +1,143 @@
+"""Evaluate a served policy in robosuite: each episode is one ``StreamActions`` session.
+
+Per episode: reset the environment with the episode's seed, then repeatedly send the current
+observation, execute ``execute`` actions of the returned chunk (default: all of it, as X-IL
+does), and stop at success or at the horizon. The report holds the success rate with a 95 %
+Wilson interval, episode lengths and the client-measured round-trip latency of every request.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from clients.client import PolicyClient
+from clients.sim.env import is_success, make_env, reset
+
+
+@dataclass
+class EvalConfig:
+    server: str = "127.0.0.1:50051"
+    task: str = "Lift"
+    episodes: int = 50
+    seed_start: int = 100_000
+    denoising_steps: int | None = None
+    execute: int | None = None  # actions executed per chunk; None = the whole chunk
+    horizon: int = 200
+    model: str = ""
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def run_episode(client: PolicyClient, env: Any, seed: int, cfg: EvalConfig) -> dict[str, Any]:
+    obs = reset(env, seed)
+    latencies: list[float] = []
+    steps, success = 0, False
+    with client.session(steps=cfg.denoising_steps, seed=seed) as session:
+        while steps < cfg.horizon and not success:
+            start = time.perf_counter()
+            chunk = session.step(obs)
+            latencies.append((time.perf_counter() - start) * 1e3)
+            assert chunk is not None
+            for action in chunk.actions[: cfg.execute or len(chunk.actions)]:
+                obs, _, _, _ = env.step(action.astype(np.float64))
+                steps += 1
+                if is_success(env):
+                    success = True
+                    break
+                if steps >= cfg.horizon:
+                    break
+    return {"seed": seed, "success": success, "length": steps, "latencies_ms": latencies}
+
+
+def _percentiles(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": math.nan, "p95": math.nan, "p99": math.nan, "mean": math.nan}
+    arr = np.asarray(values)
+    p50, p95, p99 = np.percentile(arr, [50, 95, 99])
+    return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "mean": float(arr.mean())}
+
+
+def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
+    start = time.perf_counter()
+    with PolicyClient(cfg.server, model=cfg.model) as client:
+        client.wait_ready()
+        info = client.info
+        if info.metadata.get("task") and info.metadata["task"] != cfg.task:
+            raise ValueError(
+                f"the served model was trained on {info.metadata['task']!r}, not {cfg.task!r}"
+            )
+        env = make_env(cfg.task, horizon=cfg.horizon)
+        episodes = []
+        for i in range(cfg.episodes):
+            episodes.append(run_episode(client, env, cfg.seed_start + i, cfg))
+            if progress:
+                done = sum(e["success"] for e in episodes)
+                print(f"\repisode {i + 1}/{cfg.episodes}: {done} successes", end="", flush=True)
+        if progress:
+            print()
+        env.close()
+    successes = sum(e["success"] for e in episodes)
+    latencies = [lat for e in episodes for lat in e["latencies_ms"]]
+    low, high = wilson_interval(successes, len(episodes))
+    lengths = [e["length"] for e in episodes]
+    return {
+        "success_rate": successes / max(1, len(episodes)),
+        "successes": successes,
+        "episodes": len(episodes),
+        "success_ci95": [low, high],
+        "mean_episode_length": float(np.mean(lengths)) if lengths else math.nan,
+        "mean_success_length": float(np.mean([e["length"] for e in episodes if e["success"]]))
+        if successes
+        else math.nan,
+        "latency_ms": _percentiles(latencies),
+        "requests": len(latencies),
+        "denoising_steps": cfg.denoising_steps or info.default_denoising_steps,
+        "model": {
+            "name": info.model,
+            "version": info.version,
+            "runtime": info.runtime,
+            **dict(info.components),
+        },
+        "config": asdict(cfg),
+        "seconds": time.perf_counter() - start,
+        "per_episode": [{k: v for k, v in e.items() if k != "latencies_ms"} for e in episodes],
+    }
+
+
+def print_summary(report: dict[str, Any]) -> None:
+    lat = report["latency_ms"]
+    low, high = report["success_ci95"]
+    rows = [
+        ("model", f"{report['model']['name']} ({report['model']['runtime']})"),
+        ("task", report["config"]["task"]),
+        (
+            "episodes",
+            f"{report['episodes']} (seeds {report['config']['seed_start']}.."
+            f"{report['config']['seed_start'] + report['episodes'] - 1})",
+        ),
+        ("denoising steps", str(report["denoising_steps"])),
+        (
+            "success rate",
+            f"{100 * report['success_rate']:.1f} % ({report['successes']}/"
+            f"{report['episodes']}, 95 % CI {100 * low:.1f}-{100 * high:.1f} %)",
+        ),
+        ("mean episode length", f"{report['mean_episode_length']:.1f} steps"),
+        ("round trip p50/p95/p99", f"{lat['p50']:.2f} / {lat['p95']:.2f} / {lat['p99']:.2f} ms"),
+        ("requests", str(report["requests"])),
+        ("wall time", f"{report['seconds']:.1f} s"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    for key, value in rows:
+        print(f"{key:<{width}}  {value}")

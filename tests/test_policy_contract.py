@@ -1,0 +1,123 @@
+"""The same contract for every registered member of every axis: build from config, forward
+shapes, a few training steps reduce the loss, save -> load reproduces the actions, and every
+head samples at 1, 4 and 16 steps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tests.conftest import SPEC, fake_data, observation, tiny_config, write_model
+from xil_server.architectures import ARCHITECTURES
+from xil_server.backbones import BACKBONES
+from xil_server.config import PolicyConfig
+from xil_server.encoders import ENCODERS
+from xil_server.heads import HEADS
+from xil_server.normalization import Normalizer
+from xil_server.policy import Policy
+from xil_server.runtime.engine import load_engine
+
+# One default-constructible config per registered member (type field only).
+BACKBONE_TYPES = [c.model_fields["type"].default for c in BACKBONES.config_types()]
+ARCHITECTURE_TYPES = [c.model_fields["type"].default for c in ARCHITECTURES.config_types()]
+HEAD_TYPES = [c.model_fields["type"].default for c in HEADS.config_types()]
+ENCODER_TYPES = [c.model_fields["type"].default for c in ENCODERS.config_types()]
+
+
+def combo(backbone: str, architecture: str, head: str) -> PolicyConfig:
+    return tiny_config(
+        backbone={"type": backbone, **({"n_heads": 2} if backbone == "transformer" else {})},
+        architecture={"type": architecture, "n_layers": 2},
+        head={"type": head, "max_steps": 16},
+    )
+
+
+COMBOS = [(b, a, h) for b in BACKBONE_TYPES for a in ARCHITECTURE_TYPES for h in HEAD_TYPES]
+
+
+def test_every_axis_has_members() -> None:
+    assert ENCODER_TYPES and BACKBONE_TYPES and ARCHITECTURE_TYPES and HEAD_TYPES
+
+
+@pytest.mark.parametrize(("backbone", "architecture", "head"), COMBOS)
+def test_forward_shapes(backbone: str, architecture: str, head: str) -> None:
+    cfg = combo(backbone, architecture, head)
+    policy = Policy(cfg, SPEC)
+    obs = {k: torch.from_numpy(v) for k, v in observation(SPEC, (3, cfg.obs_history)).items()}
+    context = policy.encode(obs)
+    assert context.shape[0] == 3
+    x = torch.randn(3, cfg.chunk, SPEC.action_dim)
+    pred = policy.denoise(context, x, torch.zeros(3))
+    assert pred.shape == (3, cfg.chunk, SPEC.action_dim)
+
+
+@pytest.mark.parametrize(("backbone", "architecture", "head"), COMBOS)
+def test_training_steps_reduce_loss(backbone: str, architecture: str, head: str) -> None:
+    torch.manual_seed(0)
+    cfg = combo(backbone, architecture, head)
+    policy = Policy(cfg, SPEC)
+    obs = {k: torch.from_numpy(v) for k, v in observation(SPEC, (32, cfg.obs_history)).items()}
+    actions = torch.from_numpy(
+        np.random.default_rng(0).uniform(-1, 1, (32, cfg.chunk, SPEC.action_dim)).astype(np.float32)
+    )
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+
+    def mean_loss() -> float:
+        torch.manual_seed(123)  # the same noise draws before and after training
+        with torch.no_grad():
+            return float(np.mean([policy.loss(obs, actions).item() for _ in range(8)]))
+
+    before = mean_loss()
+    for _ in range(60):
+        loss = policy.loss(obs, actions)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert mean_loss() < 0.8 * before
+
+
+@pytest.mark.parametrize(("backbone", "architecture", "head"), COMBOS)
+@pytest.mark.parametrize("steps", [1, 4, 16])
+def test_save_load_reproduces_actions(
+    tmp_path: Path, backbone: str, architecture: str, head: str, steps: int
+) -> None:
+    cfg = combo(backbone, architecture, head)
+    path = write_model(tmp_path / "m", cfg)
+    obs = observation(SPEC, (2, cfg.obs_history))
+    first = load_engine(path).predict(obs, steps, [np.random.default_rng(s) for s in (1, 2)])
+    second = load_engine(path).predict(obs, steps, [np.random.default_rng(s) for s in (1, 2)])
+    assert first.actions.shape == (2, cfg.chunk, SPEC.action_dim)
+    assert first.steps == steps
+    np.testing.assert_array_equal(first.actions, second.actions)
+    assert np.all(np.abs(first.actions) <= 1.0)
+
+
+def test_seeded_request_is_independent_of_its_batch(tiny_engine) -> None:  # type: ignore[no-untyped-def]
+    """Each row draws its noise from its own generator: batching cannot change its actions."""
+    obs = observation(SPEC, (3, 2))
+    batched = tiny_engine.predict(obs, 4, [np.random.default_rng(s) for s in (7, 8, 9)])
+    alone = tiny_engine.predict({k: v[1:2] for k, v in obs.items()}, 4, [np.random.default_rng(8)])
+    np.testing.assert_allclose(batched.actions[1], alone.actions[0], atol=1e-5)
+
+
+def test_different_seeds_give_different_actions(tiny_engine) -> None:  # type: ignore[no-untyped-def]
+    obs = observation(SPEC, (1, 2))
+    a = tiny_engine.predict(obs, 4, [np.random.default_rng(1)]).actions
+    b = tiny_engine.predict(obs, 4, [np.random.default_rng(2)]).actions
+    assert not np.allclose(a, b)
+
+
+def test_normalizer_statistics_are_used(tmp_path: Path) -> None:
+    """Serving with other statistics changes the actions: the stats travel with the weights."""
+    path = write_model(tmp_path / "m", tiny_config())
+    engine = load_engine(path)
+    obs = observation(SPEC, (1, 2))
+    a = engine.predict(obs, 4, [np.random.default_rng(0)]).actions
+    other_obs, other_actions = fake_data(SPEC, seed=5)
+    other_actions *= 0.5
+    engine.normalizer = Normalizer.fit(other_obs, other_actions, engine.config.normalization)
+    b = engine.predict(obs, 4, [np.random.default_rng(0)]).actions
+    assert not np.allclose(a, b)

@@ -1,0 +1,154 @@
+"""Simulator, scripted expert and demonstration recorder for robosuite Lift."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import pytest
+
+from clients.sim.env import STATE_KEYS, TASKS, env_metadata, is_success, make_env, reset
+from clients.sim.expert import LiftExpert, wrap_quarter
+from training.demos import POST_SUCCESS_STEPS, record_demos
+
+STATE_SHAPES = {
+    "robot0_eef_pos": (3,),
+    "robot0_eef_quat": (4,),
+    "robot0_gripper_qpos": (2,),
+    "robot0_gripper_qvel": (2,),
+    "cube_pos": (3,),
+    "cube_quat": (4,),
+    "gripper_to_cube_pos": (3,),
+}
+
+
+@pytest.fixture(scope="module")
+def env() -> Any:
+    e = make_env("Lift")
+    yield e
+    e.close()
+
+
+def test_unknown_task_names_supported_ones() -> None:
+    with pytest.raises(ValueError, match="Lift"):
+        make_env("NoSuchTask")
+    assert "Lift" in TASKS
+
+
+def test_state_keys_match_robosuite(env: Any) -> None:
+    obs = reset(env, 0)
+    assert tuple(STATE_SHAPES) == STATE_KEYS
+    for key, shape in STATE_SHAPES.items():
+        assert obs[key].shape == shape, key
+        assert obs[key].dtype in (np.float32, np.float64), key
+    assert sum(int(np.prod(obs[k].shape)) for k in STATE_KEYS) == 21
+    np.testing.assert_allclose(obs["gripper_to_cube_pos"], obs["cube_pos"] - obs["robot0_eef_pos"])
+
+
+def test_reset_is_a_function_of_seed(env: Any) -> None:
+    a = reset(env, 3)
+    env.step(np.ones(7, dtype=np.float32))  # disturb the state between resets
+    b = reset(env, 3)
+    c = reset(env, 4)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert not np.allclose(a["cube_pos"], c["cube_pos"])
+    # A second environment in the same process builds the same model and state.
+    other = make_env("Lift")
+    try:
+        np.testing.assert_array_equal(reset(other, 3)["cube_pos"], a["cube_pos"])
+    finally:
+        other.close()
+
+
+def test_wrap_quarter() -> None:
+    assert wrap_quarter(np.pi / 2 + 0.1) == pytest.approx(0.1)
+    assert wrap_quarter(-np.pi / 2 - 0.1) == pytest.approx(-0.1)
+    assert -np.pi / 4 <= wrap_quarter(np.pi / 4 + 1e-6) < np.pi / 4
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_expert_solves_lift(env: Any, seed: int) -> None:
+    expert = LiftExpert()
+    expert.reset()
+    obs = reset(env, seed)
+    steps = 0
+    while steps < 80 and not is_success(env):
+        action = expert.act(obs)
+        assert action.shape == (7,) and action.dtype == np.float32
+        assert np.all(np.abs(action) <= 1.0)
+        obs, _, _, _ = env.step(action)
+        steps += 1
+    assert is_success(env), f"seed {seed} not solved in {steps} steps"
+
+
+def test_env_metadata_is_robomimic_style(env: Any) -> None:
+    meta = json.loads(json.dumps(env_metadata(env)))
+    assert meta["env_name"] == "Lift" and meta["type"] == 1
+    assert meta["env_kwargs"]["robots"] == "Panda"
+    assert meta["env_kwargs"]["controller_configs"]["body_parts"]["right"]["type"] == "OSC_POSE"
+    assert meta["control_freq"] == 20
+
+
+def test_record_demos_schema(tmp_path: Path, env: Any) -> None:
+    out = tmp_path / "lift.hdf5"
+    summary = record_demos("Lift", 2, out, seed_start=0, progress=False)
+    assert summary.kept == 2 and summary.attempted >= 2
+    assert len(summary.seeds_kept) == 2 and summary.seconds > 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lift.hdf5"]  # no temp file left
+
+    with h5py.File(out, "r") as f:
+        data = f["data"]
+        assert sorted(data.keys()) == ["demo_0", "demo_1"]
+        assert data.attrs["kept"] == 2 and data.attrs["attempted"] == summary.attempted
+        assert data.attrs["task"] == "Lift" and data.attrs["expert"] == "LiftExpert"
+        env_args = json.loads(data.attrs["env_args"])
+        assert {"env_name", "type", "env_kwargs"} <= set(env_args)
+        total = 0
+        for i, seed in enumerate(summary.seeds_kept):
+            demo = data[f"demo_{i}"]
+            n = int(demo.attrs["num_samples"])
+            assert int(demo.attrs["seed"]) == seed
+            actions = demo["actions"][()]
+            assert actions.shape == (n, 7) and actions.dtype == np.float32
+            assert np.all(np.abs(actions) <= 1.0)
+            first = reset(env, seed)
+            low_dim = {k for k, v in first.items() if np.asarray(v).ndim <= 1}
+            assert set(demo["obs"].keys()) == low_dim
+            for key in low_dim:
+                arr = demo["obs"][key][()]
+                assert arr.shape == (n, *np.shape(first[key])), key
+                assert arr.dtype == np.asarray(first[key]).dtype, key
+                # Row 0 is the observation before the first action.
+                np.testing.assert_array_equal(arr[0], first[key], err_msg=key)
+            assert demo["dones"].shape == (n,) and demo["rewards"].shape == (n,)
+            _replay_succeeds(env, seed, actions, n)
+            total += n
+        assert int(data.attrs["total"]) == total == summary.total_steps
+
+
+def _replay_succeeds(env: Any, seed: int, actions: np.ndarray, n: int) -> None:
+    """Replaying the stored actions from reset(seed) reaches success, then the tail."""
+    reset(env, seed)
+    first_success = None
+    for t, action in enumerate(actions):
+        env.step(action)
+        if first_success is None and is_success(env):
+            first_success = t
+    assert first_success == n - 1 - POST_SUCCESS_STEPS
+    assert is_success(env)
+
+
+def test_record_demos_crash_leaves_no_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import training.demos as demos
+
+    def boom(*args: Any, **kwargs: Any) -> Any:
+        raise RuntimeError("simulated crash")
+
+    monkeypatch.setattr(demos, "run_episode", boom)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        record_demos("Lift", 1, tmp_path / "lift.hdf5", progress=False)
+    assert list(tmp_path.iterdir()) == []

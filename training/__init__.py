@@ -1,0 +1,1 @@
+"""Training-side utilities: demonstration recording, datasets and trainers."""

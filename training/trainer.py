@@ -1,0 +1,264 @@
+"""One trainer for every policy: AdamW, warmup + cosine LR, EMA, JSONL metrics, periodic and
+final checkpoints, exact resume. Hooks see every step, so evaluation or other periodic work
+plugs in without a copy of the loop.
+
+Output directory::
+
+    train_config.json       the validated config (with overrides applied)
+    metrics.jsonl           one JSON object per log step
+    checkpoints/step_<N>/   servable checkpoint + trainer_state.* (resumable)
+    model/                  the final EMA model, servable (no optimizer state)
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from training.config import TrainConfig
+from training.dataset import DemoDataset
+from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, save_checkpoint
+from xil_server.normalization import Normalizer
+from xil_server.policy import Policy
+
+STATE_TENSORS = "trainer_state.safetensors"
+STATE_JSON = "trainer_state.json"
+
+
+class EMA:
+    """Exponential moving average of the parameters and buffers, used for serving."""
+
+    def __init__(self, model: torch.nn.Module, decay: float) -> None:
+        self.decay = decay
+        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        # Warm-up so early steps are not dominated by the random initialisation.
+        decay = min(self.decay, (1 + step) / (10 + step))
+        for ema_p, p in zip(
+            self.model.state_dict().values(), model.state_dict().values(), strict=True
+        ):
+            if ema_p.dtype.is_floating_point:
+                ema_p.lerp_(p, 1 - decay)
+            else:
+                ema_p.copy_(p)
+
+
+def lr_at(cfg: TrainConfig, step: int) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    cosine = 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * cosine)
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def git_commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=Path(__file__).parent,
+        )
+        return out.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+@dataclass
+class TrainState:
+    step: int = 0
+    history: list[dict[str, float]] = field(default_factory=list)
+
+
+Hook = Callable[["Trainer", int, dict[str, float]], None]
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, out: Path, hooks: list[Hook] | None = None) -> None:
+        self.cfg = cfg
+        self.out = Path(out)
+        self.hooks = hooks or []
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        raw = DemoDataset.load(
+            Path(cfg.data), cfg.policy.observation_keys(), cfg.policy.obs_history, cfg.policy.chunk
+        )
+        self.spec = raw.spec(cfg.task, cfg.control_rate_hz)
+        self.normalizer: Normalizer = raw.fit_normalizer(cfg.policy.normalization)
+        self.data = raw.normalized(self.normalizer)
+        self.policy = Policy(cfg.policy, self.spec)
+        self.ema = EMA(self.policy, cfg.ema_decay)
+        self.optimizer = torch.optim.AdamW(
+            self.policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay
+        )
+        self.step = 0
+        self.provenance: dict[str, Any] = {
+            "data": str(cfg.data),
+            "data_sha256": file_sha256(Path(cfg.data)),
+            "demos": raw.n_demos,
+            "samples": len(raw),
+            "command": " ".join(["xil", *sys.argv[1:]]) if sys.argv else "",
+            "seed": cfg.seed,
+            "git_commit": git_commit(),
+            "parameters": self.policy.num_parameters(),
+        }
+
+    # ------------------------------------------------------------------ loop
+
+    def train_step(self) -> dict[str, float]:
+        self.policy.train()
+        rows = self.rng.integers(0, len(self.data), self.cfg.batch_size)
+        obs_np, act_np = self.data.batch(rows)
+        obs = {k: torch.from_numpy(v) for k, v in obs_np.items()}
+        actions = torch.from_numpy(act_np)
+        lr = lr_at(self.cfg, self.step)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.bf16):
+            loss = self.policy.loss(obs, actions)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.grad_clip)
+        self.optimizer.step()
+        self.ema.update(self.policy, self.step)
+        self.step += 1
+        return {"loss": loss.detach().item(), "lr": lr, "grad_norm": grad_norm.item()}
+
+    def fit(self, progress: bool = True) -> Path:
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "train_config.json").write_text(self.cfg.model_dump_json(indent=2) + "\n")
+        bar = _progress(self.cfg.steps, self.step, progress)
+        window: list[float] = []
+        start = time.perf_counter()
+        with open(self.out / "metrics.jsonl", "a") as log:
+            while self.step < self.cfg.steps:
+                metrics = self.train_step()
+                window.append(metrics["loss"])
+                if bar is not None:
+                    bar.update(1)
+                if self.step % self.cfg.log_every == 0 or self.step == self.cfg.steps:
+                    metrics = {
+                        "step": self.step,
+                        **metrics,
+                        "loss": float(np.mean(window)),
+                        "elapsed_s": round(time.perf_counter() - start, 2),
+                    }
+                    window.clear()
+                    log.write(json.dumps(metrics) + "\n")
+                    log.flush()
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{metrics['loss']:.4f}")
+                if self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps:
+                    self.save(self.out / "checkpoints" / f"step_{self.step:06d}", resumable=True)
+                for hook in self.hooks:
+                    hook(self, self.step, metrics)
+        if bar is not None:
+            bar.close()
+        return self.save(self.out / "model", resumable=False)
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def meta(self) -> CheckpointMeta:
+        return CheckpointMeta(
+            format_version=FORMAT_VERSION,
+            name=self.cfg.name,
+            version=f"step-{self.step}",
+            policy=self.cfg.policy,
+            spec=self.spec,
+            provenance={**self.provenance, "steps": self.step},
+        )
+
+    def save(self, path: Path, resumable: bool) -> Path:
+        weights = {k: v.detach().float().numpy() for k, v in self.ema.model.state_dict().items()}
+        save_checkpoint(path, self.meta(), weights, self.normalizer)
+        if resumable:
+            self._save_state(path)
+        return path
+
+    def _save_state(self, path: Path) -> None:
+        tensors = {
+            f"policy.{k}": v.detach().contiguous() for k, v in self.policy.state_dict().items()
+        }
+        tensors.update(
+            {f"ema.{k}": v.detach().contiguous() for k, v in self.ema.model.state_dict().items()}
+        )
+        opt = self.optimizer.state_dict()
+        for index, state in opt["state"].items():
+            for name, value in state.items():
+                tensors[f"optim.{index}.{name}"] = torch.as_tensor(value).contiguous()
+        tensors["torch_rng"] = torch.get_rng_state()
+        save_file(tensors, str(path / STATE_TENSORS))
+        (path / STATE_JSON).write_text(
+            json.dumps(
+                {
+                    "step": self.step,
+                    "param_groups": opt["param_groups"],
+                    "numpy_rng": self.rng.bit_generator.state,
+                },
+                indent=1,
+            )
+        )
+
+    def resume(self, path: Path) -> None:
+        """Continue exactly where a resumable checkpoint stopped."""
+        path = Path(path)
+        if not (path / STATE_TENSORS).is_file():
+            raise FileNotFoundError(f"{path}: no {STATE_TENSORS}; not a resumable checkpoint")
+        tensors = load_file(str(path / STATE_TENSORS))
+        state = json.loads((path / STATE_JSON).read_text())
+        self.policy.load_state_dict(
+            {k[7:]: v for k, v in tensors.items() if k.startswith("policy.")}
+        )
+        self.ema.model.load_state_dict(
+            {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
+        )
+        per_param: dict[int, dict[str, torch.Tensor]] = {}
+        for key, value in tensors.items():
+            if key.startswith("optim."):
+                _, index, name = key.split(".", 2)
+                per_param.setdefault(int(index), {})[name] = value
+        self.optimizer.load_state_dict({"state": per_param, "param_groups": state["param_groups"]})
+        torch.set_rng_state(tensors["torch_rng"])
+        self.rng.bit_generator.state = state["numpy_rng"]
+        self.step = int(state["step"])
+
+
+def latest_checkpoint(out: Path) -> Path | None:
+    found = sorted((Path(out) / "checkpoints").glob("step_*"))
+    return found[-1] if found else None
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, initial=initial, desc="train", unit="step", dynamic_ncols=True)

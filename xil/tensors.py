@@ -1,0 +1,61 @@
+"""numpy <-> ``xil.v1.Tensor``: raw little-endian bytes + dtype + shape.
+
+Decoding is strict and typed: anything that is not a well-formed tensor raises
+:class:`TensorError` with a message naming the tensor and the problem, never a bare
+numpy/protobuf exception. The decoded array is a zero-copy, read-only view of the bytes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from xil.v1 import policy_pb2 as pb
+
+# The dtypes the wire carries, by their numpy names.
+DTYPES: dict[str, np.dtype] = {
+    name: np.dtype(name).newbyteorder("<")
+    for name in ("float16", "float32", "float64", "uint8", "int8", "int32", "int64", "bool")
+}
+MAX_RANK = 8
+
+
+class TensorError(ValueError):
+    """A tensor message that cannot be decoded, or does not match what was expected."""
+
+
+def encode(array: np.ndarray | float | int) -> pb.Tensor:
+    """Encode an array (0-d scalars included) without per-element work."""
+    arr = np.asarray(array)
+    name = arr.dtype.name
+    if name not in DTYPES:
+        raise TensorError(f"dtype {name} cannot be sent; supported: {', '.join(DTYPES)}")
+    arr = np.asarray(arr, dtype=DTYPES[name], order="C")  # (ascontiguousarray makes 0-d 1-d)
+    return pb.Tensor(dtype=name, shape=arr.shape, data=arr.tobytes())
+
+
+def decode(msg: pb.Tensor, name: str = "tensor", max_elements: int = 1 << 26) -> np.ndarray:
+    """Decode ``msg`` into a read-only array; ``name`` is used in error messages."""
+    dtype = DTYPES.get(msg.dtype)
+    if dtype is None:
+        raise TensorError(f"{name}: unknown dtype {msg.dtype!r}; supported: {', '.join(DTYPES)}")
+    shape = tuple(int(d) for d in msg.shape)
+    if len(shape) > MAX_RANK:
+        raise TensorError(f"{name}: rank {len(shape)} exceeds the maximum of {MAX_RANK}")
+    if any(d < 0 for d in shape):
+        raise TensorError(f"{name}: negative dimension in shape {list(shape)}")
+    count = 1
+    for d in shape:
+        count *= d
+    if count > max_elements:
+        raise TensorError(f"{name}: {count} elements exceed the limit of {max_elements}")
+    expected = count * dtype.itemsize
+    if len(msg.data) != expected:
+        raise TensorError(
+            f"{name}: {len(msg.data)} data bytes do not match shape {list(shape)} of "
+            f"{msg.dtype} ({expected} bytes expected)"
+        )
+    return np.frombuffer(msg.data, dtype=dtype).reshape(shape)
+
+
+def encode_map(arrays: dict[str, np.ndarray]) -> dict[str, pb.Tensor]:
+    return {key: encode(value) for key, value in arrays.items()}

@@ -1,0 +1,3 @@
+from xil_cli.main import main
+
+raise SystemExit(main())

@@ -1,0 +1,187 @@
+"""``xil demos | train | serve | eval | info``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+
+def _demos(args: argparse.Namespace) -> int:
+    from training.demos import record_demos
+
+    summary = record_demos(
+        args.task,
+        args.episodes,
+        args.out,
+        seed_start=args.seed_start,
+        max_steps=args.max_steps,
+        progress=not args.quiet,
+    )
+    print(
+        f"xil demos: attempted {summary.attempted}, kept {summary.kept} successful episodes "
+        f"({summary.total_steps} steps) in {summary.seconds:.1f} s -> {args.out}"
+    )
+    return 0 if summary.kept == args.episodes else 1
+
+
+def _train(args: argparse.Namespace) -> int:
+    from training.config import load_train_config
+    from training.trainer import Trainer, latest_checkpoint
+    from xil_server.checkpoint import read_json
+
+    raw = read_json(args.config)
+    overrides = list(args.set)
+    if args.data:
+        overrides.append(f"data={args.data}")
+    cfg = load_train_config(raw, overrides)
+    trainer = Trainer(cfg, args.out)
+    if args.resume:
+        resume = Path(args.resume)
+        if resume == Path(args.out) or (resume / "checkpoints").is_dir():
+            found = latest_checkpoint(resume)
+            if found is None:
+                raise SystemExit(f"xil train: {resume} has no checkpoints to resume from")
+            resume = found
+        trainer.resume(resume)
+        print(f"xil train: resumed from {resume} at step {trainer.step}")
+    print(
+        f"xil train: {cfg.name}: {trainer.policy.num_parameters():,} parameters, "
+        f"{len(trainer.data)} samples from {trainer.data.n_demos} demos"
+    )
+    model = trainer.fit(progress=not args.quiet)
+    print(f"xil train: final EMA model -> {model}")
+    return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from xil_server.serving.server import serve
+
+    serve(
+        args.model,
+        host=args.host,
+        port=args.port,
+        name=args.name,
+        device=args.device,
+        ready_file=args.ready_file,
+    )
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from clients.sim.evaluate import EvalConfig, evaluate, print_summary
+
+    cfg = EvalConfig(
+        server=args.server,
+        task=args.task,
+        episodes=args.episodes,
+        seed_start=args.seed_start,
+        denoising_steps=args.denoising_steps,
+        execute=args.execute,
+        horizon=args.horizon,
+        model=args.model_name,
+    )
+    report = evaluate(cfg, progress=not args.quiet)
+    print_summary(report)
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
+        print(f"report -> {args.report}")
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    from google.protobuf.json_format import MessageToDict
+
+    from clients.client import PolicyClient
+
+    with PolicyClient(args.server) as client:
+        print(json.dumps(MessageToDict(client.info), indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="xil", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("demos", help="record scripted demonstrations to HDF5")
+    p.add_argument("--task", default="Lift")
+    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--seed-start", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=200)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_demos)
+
+    p = sub.add_parser("train", help="train a policy from a config file")
+    p.add_argument("--config", type=Path, required=True, help="JSON training config")
+    p.add_argument("--out", type=Path, required=True, help="run directory")
+    p.add_argument("--data", help="override the config's data file")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field, e.g. --set steps=500 --set policy.dim=64",
+    )
+    p.add_argument(
+        "--resume", help="a checkpoint directory, or a run directory (latest checkpoint)"
+    )
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("serve", help="serve a model over gRPC")
+    p.add_argument(
+        "--model", type=Path, default=None, help="model directory (default: shipped model)"
+    )
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=50051)
+    p.add_argument("--name", default=None, help="model name clients use (default: directory name)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--ready-file", type=Path, default=None, help="write the bound port here once serving"
+    )
+    p.set_defaults(func=_serve)
+
+    p = sub.add_parser("eval", help="evaluate a served policy in robosuite")
+    p.add_argument("--server", default="127.0.0.1:50051")
+    p.add_argument("--task", default="Lift")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed-start", type=int, default=100_000)
+    p.add_argument("--denoising-steps", type=int, default=None)
+    p.add_argument(
+        "--execute", type=int, default=None, help="actions executed per chunk (default: all)"
+    )
+    p.add_argument("--horizon", type=int, default=200)
+    p.add_argument("--model-name", default="", help="model to ask the server for")
+    p.add_argument("--report", type=Path, default=None, help="write the JSON report here")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_eval)
+
+    p = sub.add_parser("info", help="print a server's GetPolicyInfo")
+    p.add_argument("--server", default="127.0.0.1:50051")
+    p.set_defaults(func=_info)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        return 130
+    except Exception as err:  # a clear one-line error, not a traceback, for known failures
+        from xil_server.checkpoint import CheckpointError
+
+        known: tuple[type[BaseException], ...] = (CheckpointError, FileNotFoundError, ValueError)
+        if isinstance(err, known) and not args.verbose:
+            print(f"xil {args.command}: error: {err}", file=sys.stderr)
+            return 2
+        raise

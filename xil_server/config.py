@@ -1,0 +1,177 @@
+"""Validated configuration: one discriminated union per X-IL axis (the ``type`` field).
+
+Adding a member to an axis = one config class here + one builder in that axis' package.
+Every model forbids unknown fields, so a typo in a config file is an error naming the field.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# --------------------------------------------------------------------------- specs
+
+
+class ObservationSpec(Strict):
+    """One observation key: the shape of ONE frame (no batch or time axis)."""
+
+    name: str
+    shape: tuple[int, ...]
+    dtype: str = "float32"
+
+
+class PolicySpec(Strict):
+    """What the policy consumes and produces; travels with the checkpoint."""
+
+    observations: tuple[ObservationSpec, ...]
+    action_dim: int = Field(gt=0)
+    control_rate_hz: float = Field(20.0, gt=0)
+    action_low: float = -1.0
+    action_high: float = 1.0
+    task: str | None = None
+
+    def observation(self, name: str) -> ObservationSpec:
+        for obs in self.observations:
+            if obs.name == name:
+                return obs
+        known = ", ".join(o.name for o in self.observations)
+        raise KeyError(f"observation {name!r} is not in the spec (known: {known})")
+
+
+# --------------------------------------------------------------------------- encoders
+
+
+class StateEncoderConfig(Strict):
+    """Low-dim state: the listed keys are concatenated per frame -> MLP -> one token per frame."""
+
+    type: Literal["state"] = "state"
+    keys: tuple[str, ...] = Field(min_length=1)
+    hidden_dim: int = Field(256, gt=0)
+    n_layers: int = Field(2, ge=1)
+    dropout: float = Field(0.0, ge=0.0, lt=1.0)
+
+
+EncoderConfig = Annotated[StateEncoderConfig, Field(discriminator="type")]
+
+# --------------------------------------------------------------------------- backbones
+
+
+class TransformerConfig(Strict):
+    """Self-attention mixer (the X-Layer) of an X-Block."""
+
+    type: Literal["transformer"] = "transformer"
+    n_heads: int = Field(4, gt=0)
+    causal: bool = True
+    dropout: float = Field(0.0, ge=0.0, lt=1.0)
+
+
+BackboneConfig = Annotated[TransformerConfig, Field(discriminator="type")]
+
+# --------------------------------------------------------------------------- architectures
+
+
+class DecoderOnlyConfig(Strict):
+    """One stack over ``[noise level, goal, obs..., noisy actions]``; AdaLN on the noise level."""
+
+    type: Literal["decoder_only"] = "decoder_only"
+    n_layers: int = Field(4, ge=1)
+    adaln: bool = True
+    mlp_ratio: float = Field(4.0, gt=0)
+    dropout: float = Field(0.0, ge=0.0, lt=1.0)
+
+
+ArchitectureConfig = Annotated[DecoderOnlyConfig, Field(discriminator="type")]
+
+# --------------------------------------------------------------------------- heads
+
+
+class BesoConfig(Strict):
+    """BESO: EDM-preconditioned score model, exponential sigma schedule, DDIM sampler."""
+
+    type: Literal["beso"] = "beso"
+    sigma_data: float = Field(0.5, gt=0)
+    sigma_min: float = Field(0.001, gt=0)
+    sigma_max: float = Field(80.0, gt=0)
+    # Log-logistic training density of sigma (location log(sigma_data), this scale).
+    train_scale: float = Field(0.5, gt=0)
+    # ddim: deterministic (equal to Euler on the probability-flow ODE in sigma);
+    # euler_ancestral: adds fresh noise each step, as in the BESO paper.
+    sampler: Literal["ddim", "euler_ancestral"] = "ddim"
+    default_steps: int = Field(4, ge=1)
+    max_steps: int = Field(64, ge=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> BesoConfig:
+        if self.sigma_min >= self.sigma_max:
+            raise ValueError(
+                f"sigma_min ({self.sigma_min}) must be below sigma_max ({self.sigma_max})"
+            )
+        if self.default_steps > self.max_steps:
+            raise ValueError(
+                f"default_steps ({self.default_steps}) exceeds max_steps ({self.max_steps})"
+            )
+        return self
+
+
+HeadConfig = Annotated[BesoConfig, Field(discriminator="type")]
+
+# --------------------------------------------------------------------------- policy
+
+
+class NormalizationConfig(Strict):
+    observations: Literal["gaussian", "none"] = "gaussian"
+    actions: Literal["minmax", "gaussian", "none"] = "minmax"
+
+
+class PolicyConfig(Strict):
+    """A point in the X-IL design space: encoders x backbone x architecture x head."""
+
+    dim: int = Field(128, gt=0, description="token width D")
+    obs_history: int = Field(1, ge=1)
+    chunk: int = Field(10, ge=1, description="actions per predicted chunk")
+    encoders: tuple[EncoderConfig, ...] = Field(min_length=1)
+    backbone: BackboneConfig = TransformerConfig()
+    architecture: ArchitectureConfig = DecoderOnlyConfig()
+    head: HeadConfig = BesoConfig()
+    normalization: NormalizationConfig = NormalizationConfig()
+
+    @model_validator(mode="after")
+    def _check(self) -> PolicyConfig:
+        heads = getattr(self.backbone, "n_heads", 1)
+        if self.dim % heads:
+            raise ValueError(f"dim ({self.dim}) must be divisible by backbone.n_heads ({heads})")
+        return self
+
+    def observation_keys(self) -> tuple[str, ...]:
+        """Every observation key some encoder reads, in first-use order."""
+        keys: list[str] = []
+        for enc in self.encoders:
+            keys.extend(k for k in enc.keys if k not in keys)
+        return tuple(keys)
+
+    def components(self) -> dict[str, str]:
+        return {
+            "encoders": "+".join(e.type for e in self.encoders),
+            "backbone": self.backbone.type,
+            "architecture": self.architecture.type,
+            "head": self.head.type,
+        }
+
+
+def set_override(data: dict[str, Any], dotted: str, value: Any) -> None:
+    """Apply ``a.b.c=value`` to a nested dict (lists indexed by number): CLI overrides."""
+    parts = dotted.split(".")
+    node: Any = data
+    for part in parts[:-1]:
+        node = node[int(part)] if isinstance(node, list) else node.setdefault(part, {})
+    last = parts[-1]
+    if isinstance(node, list):
+        node[int(last)] = value
+    else:
+        node[last] = value

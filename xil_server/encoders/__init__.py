@@ -1,0 +1,15 @@
+"""Observation encoders: ``dict[str, Tensor(B, T, ...)] -> tokens (B, N, D)``.
+
+Each encoder declares ``n_tokens`` from its config and the spec, so the architecture is
+sized without a dummy forward pass. Builders: ``(cfg, spec, dim, obs_history)``.
+"""
+
+from __future__ import annotations
+
+from xil_server.config import StateEncoderConfig
+from xil_server.encoders.state import StateEncoder
+from xil_server.interfaces import ObservationEncoder
+from xil_server.registry import Registry
+
+ENCODERS: Registry[ObservationEncoder] = Registry("encoder")
+ENCODERS.register(StateEncoderConfig, StateEncoder)

@@ -1,0 +1,89 @@
+"""The runtime-independent inference pipeline.
+
+``obs (B, T, ...) -> normalize -> runtime.encode -> sampling plan over runtime.denoise ->
+unnormalize -> clip -> actions (B, Ta, Da)``. Imports no torch.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from xil_server.checkpoint import WEIGHTS_FILE, CheckpointError, CheckpointMeta, load_checkpoint
+from xil_server.normalization import Normalizer
+from xil_server.samplers import make_plan, request_noise, run_plan, step_range
+
+
+class Runtime(Protocol):
+    name: str
+
+    def encode(self, obs: Mapping[str, np.ndarray]) -> Any:
+        """Normalized obs (B, T, ...) -> an opaque context, reused by every denoise call."""
+
+    def denoise(self, context: Any, x: np.ndarray, level: np.ndarray) -> np.ndarray:
+        """x (B, Ta, Da) float32, level (B,) float32 -> prediction (B, Ta, Da) float32."""
+
+
+@dataclass
+class Prediction:
+    actions: np.ndarray  # (B, Ta, Da) float32
+    steps: int
+    inference_ms: float
+
+
+class PolicyEngine:
+    def __init__(self, runtime: Runtime, meta: CheckpointMeta, normalizer: Normalizer) -> None:
+        self.runtime = runtime
+        self.meta = meta
+        self.normalizer = normalizer
+        self.steps = step_range(meta.policy.head)
+
+    @property
+    def spec(self):
+        return self.meta.spec
+
+    @property
+    def config(self):
+        return self.meta.policy
+
+    def predict(
+        self,
+        obs: Mapping[str, np.ndarray],
+        steps: int | None = None,
+        rngs: Sequence[np.random.Generator] | None = None,
+    ) -> Prediction:
+        """obs[key] (B, T, *frame_shape) as the spec declares; one generator per batch row."""
+        n_steps = self.steps.check(steps)
+        batch = next(iter(obs.values())).shape[0]
+        generators = (
+            list(rngs) if rngs is not None else [np.random.default_rng() for _ in range(batch)]
+        )
+        if len(generators) != batch:
+            raise ValueError(f"{len(generators)} generators for a batch of {batch}")
+        start = time.perf_counter()
+        plan = make_plan(self.config.head, n_steps)
+        context = self.runtime.encode(self.normalizer.normalize_observations(obs))
+        noise = request_noise(generators, (self.config.chunk, self.spec.action_dim))
+        x = run_plan(
+            plan, lambda x_in, level: self.runtime.denoise(context, x_in, level), noise, batch
+        )
+        # The model works in [-1, 1] (min-max) space; clip there, then map back and bound.
+        actions = self.normalizer.unnormalize_actions(np.clip(x, -1.0, 1.0))
+        actions = np.clip(actions, self.spec.action_low, self.spec.action_high)
+        return Prediction(actions, n_steps, (time.perf_counter() - start) * 1e3)
+
+
+def load_engine(path: Path, device: str = "cpu") -> PolicyEngine:
+    """Load a model directory: a torch checkpoint (``model.safetensors``)."""
+    path = Path(path)
+    if (path / WEIGHTS_FILE).exists():
+        from xil_server.runtime.torch_runtime import TorchRuntime
+
+        ckpt = load_checkpoint(path)
+        return PolicyEngine(TorchRuntime.from_checkpoint(ckpt, device), ckpt.meta, ckpt.normalizer)
+    raise CheckpointError(f"{path}: no {WEIGHTS_FILE} found (not a model directory?)")

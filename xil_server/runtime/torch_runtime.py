@@ -1,0 +1,63 @@
+"""The torch runtime: runs a :class:`~xil_server.policy.Policy` on numpy in, numpy out."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+
+from xil_server.checkpoint import WEIGHTS_FILE, Checkpoint, CheckpointError
+from xil_server.policy import Policy
+
+
+def to_tensor(array: np.ndarray, device: torch.device) -> torch.Tensor:
+    # Wire arrays are read-only views of the request bytes; torch wants writable memory.
+    return torch.from_numpy(np.require(array, requirements=["C", "W"])).to(device)
+
+
+def load_weights(policy: Policy, weights: Mapping[str, np.ndarray], source: str) -> None:
+    """Strict load; a mismatch names the keys instead of torch's generic error."""
+    expected = policy.state_dict()
+    missing = sorted(set(expected) - set(weights))
+    unexpected = sorted(set(weights) - set(expected))
+    wrong = [
+        f"{k}: {tuple(weights[k].shape)} vs {tuple(expected[k].shape)}"
+        for k in expected
+        if k in weights and tuple(weights[k].shape) != tuple(expected[k].shape)
+    ]
+    if missing or unexpected or wrong:
+        parts = [
+            f"missing {missing[:5]}" if missing else "",
+            f"unexpected {unexpected[:5]}" if unexpected else "",
+            f"shape mismatch {wrong[:5]}" if wrong else "",
+        ]
+        raise CheckpointError(
+            f"{source}: weights do not match the config: " + "; ".join(p for p in parts if p)
+        )
+    policy.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in weights.items()})
+
+
+class TorchRuntime:
+    name = "torch"
+
+    def __init__(self, policy: Policy, device: str | torch.device = "cpu") -> None:
+        self.device = torch.device(device)
+        self.policy = policy.to(self.device).eval()
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: Checkpoint, device: str = "cpu") -> TorchRuntime:
+        policy = Policy(ckpt.config, ckpt.spec)
+        load_weights(policy, ckpt.weights, f"{ckpt.path}/{WEIGHTS_FILE}")
+        return cls(policy, device)
+
+    @torch.inference_mode()
+    def encode(self, obs: Mapping[str, np.ndarray]) -> torch.Tensor:
+        return self.policy.encode({k: to_tensor(v, self.device) for k, v in obs.items()})
+
+    @torch.inference_mode()
+    def denoise(self, context: torch.Tensor, x: np.ndarray, level: np.ndarray) -> np.ndarray:
+        pred = self.policy.denoise(
+            context, to_tensor(x, self.device), to_tensor(level, self.device)
+        )
+        return pred.float().cpu().numpy()
