@@ -14,7 +14,6 @@ Layout written (only successful episodes are kept)::
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
@@ -190,27 +189,3 @@ def record_demos(
         )
     summary.seconds = time.perf_counter() - start
     return summary
-
-
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Record scripted demonstrations to HDF5.")
-    parser.add_argument("--task", default="Lift")
-    parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--seed-start", type=int, default=0)
-    parser.add_argument("--max-steps", type=int, default=200)
-    parser.add_argument("--no-progress", action="store_true")
-    args = parser.parse_args(argv)
-    summary = record_demos(
-        args.task,
-        args.episodes,
-        args.out,
-        seed_start=args.seed_start,
-        max_steps=args.max_steps,
-        progress=not args.no_progress,
-    )
-    print(json.dumps(summary.__dict__))
-
-
-if __name__ == "__main__":
-    main()

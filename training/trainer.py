@@ -17,7 +17,6 @@ import hashlib
 import json
 import math
 import subprocess
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -98,7 +97,14 @@ Hook = Callable[["Trainer", int, dict[str, float]], None]
 
 
 class Trainer:
-    def __init__(self, cfg: TrainConfig, out: Path, hooks: list[Hook] | None = None) -> None:
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        out: Path,
+        hooks: list[Hook] | None = None,
+        command: str | None = None,
+    ) -> None:
+        """``command``: how the run was launched, recorded in the checkpoint's provenance."""
         self.cfg = cfg
         self.out = Path(out)
         self.hooks = hooks or []
@@ -123,7 +129,7 @@ class Trainer:
             "data_sha256": file_sha256(Path(cfg.data)),
             "demos": raw.n_demos,
             "samples": len(raw),
-            "command": " ".join(["xil", *sys.argv[1:]]) if sys.argv else "",
+            "command": command or "training.trainer.Trainer (Python API)",
             "seed": cfg.seed,
             "git_commit": git_commit(),
             "parameters": self.policy.num_parameters(),

@@ -37,7 +37,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.data:
         overrides.append(f"data={args.data}")
     cfg = load_train_config(raw, overrides)
-    trainer = Trainer(cfg, args.out)
+    trainer = Trainer(cfg, args.out, command=" ".join(["xil", *sys.argv[1:]]))
     if args.resume:
         resume = Path(args.resume)
         if resume == Path(args.out) or (resume / "checkpoints").is_dir():
@@ -66,6 +66,7 @@ def _serve(args: argparse.Namespace) -> int:
         name=args.name,
         device=args.device,
         ready_file=args.ready_file,
+        threads=args.threads,
     )
     return 0
 
@@ -141,6 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=50051)
     p.add_argument("--name", default=None, help="model name clients use (default: directory name)")
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch intra-op threads (default 1; see README)"
+    )
     p.add_argument(
         "--ready-file", type=Path, default=None, help="write the bound port here once serving"
     )

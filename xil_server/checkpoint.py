@@ -123,16 +123,33 @@ def load_tensors(file: Path) -> dict[str, np.ndarray]:
         raise CheckpointError(f"{file}: missing")
     try:
         return load_file(str(file))
-    except (SafetensorError, OSError, ValueError) as err:
-        raise CheckpointError(f"{file}: corrupt or not a safetensors file ({err})") from None
+    except (SafetensorError, OSError, ValueError, TypeError) as err:
+        # TypeError: a dtype numpy cannot represent (e.g. bfloat16 weights).
+        raise CheckpointError(
+            f"{file}: corrupt, not a safetensors file, or a dtype numpy cannot load ({err})"
+        ) from None
 
 
 def load_normalizer(path: Path, spec: PolicySpec) -> Normalizer:
     file = Path(path) / NORMALIZER_FILE
     try:
-        return Normalizer.from_tensors(load_tensors(file), float_keys(spec))
+        normalizer = Normalizer.from_tensors(load_tensors(file), float_keys(spec))
     except KeyError as err:
         raise CheckpointError(f"{file}: {err.args[0]}") from None
+    # Wrong-shaped statistics would broadcast silently into wrong actions.
+    expected: dict[str, tuple[int, ...]] = {"action": (spec.action_dim,)}
+    expected.update({f"obs.{k}": spec.observation(k).shape for k in normalizer.observations})
+    affines = {"action": normalizer.actions}
+    affines.update({f"obs.{k}": v for k, v in normalizer.observations.items()})
+    for name, affine in affines.items():
+        for part in ("shift", "scale"):
+            got = getattr(affine, part).shape
+            if got != tuple(expected[name]):
+                raise CheckpointError(
+                    f"{file}: {name}.{part} has shape {list(got)}, the spec expects "
+                    f"{list(expected[name])}"
+                )
+    return normalizer
 
 
 def load_checkpoint(path: Path) -> Checkpoint:

@@ -9,6 +9,7 @@ Wilson interval, episode lengths and the client-measured round-trip latency of e
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -69,6 +70,14 @@ def _percentiles(values: list[float]) -> dict[str, float]:
     return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "mean": float(arr.mean())}
 
 
+def _progress(done: int, total: int, successes: int) -> None:
+    line = f"episode {done}/{total}: {successes} successes"
+    if sys.stdout.isatty():  # one updating line on a terminal, a line per 10 in a log
+        print(f"\r{line}", end="\n" if done == total else "", flush=True)
+    elif done % 10 == 0 or done == total:
+        print(line, flush=True)
+
+
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     start = time.perf_counter()
     with PolicyClient(cfg.server, model=cfg.model) as client:
@@ -83,10 +92,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         for i in range(cfg.episodes):
             episodes.append(run_episode(client, env, cfg.seed_start + i, cfg))
             if progress:
-                done = sum(e["success"] for e in episodes)
-                print(f"\repisode {i + 1}/{cfg.episodes}: {done} successes", end="", flush=True)
-        if progress:
-            print()
+                _progress(i + 1, cfg.episodes, sum(e["success"] for e in episodes))
         env.close()
     successes = sum(e["success"] for e in episodes)
     latencies = [lat for e in episodes for lat in e["latencies_ms"]]

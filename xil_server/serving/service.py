@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 from collections.abc import Iterator
@@ -48,7 +49,7 @@ class ModelHandle:
             if key in meta.provenance:
                 metadata[f"provenance.{key}"] = str(meta.provenance[key])
         if meta.evaluation:
-            metadata.update({f"evaluation.{k}": str(v) for k, v in meta.evaluation.items()})
+            metadata.update({f"evaluation.{k}": json.dumps(v) for k, v in meta.evaluation.items()})
         return pb.PolicyInfo(
             model=self.name,
             version=meta.version,
