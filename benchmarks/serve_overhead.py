@@ -22,7 +22,7 @@ import numpy as np
 
 from clients.client import PolicyClient
 from xil_server.runtime.engine import load_engine
-from xil_server.serving.server import default_model_dir, set_torch_threads
+from xil_server.serving.server import default_model_dir
 
 
 def start_server(model: Path, threads: int) -> tuple[subprocess.Popen[bytes], str]:
@@ -47,12 +47,11 @@ def main() -> None:
         "--steps", type=int, default=None, help="denoising steps (default: model's)"
     )
     parser.add_argument(
-        "--threads", type=int, default=1, help="torch threads, the same in both processes"
+        "--threads", type=int, default=1, help="runtime threads, the same in both processes"
     )
     args = parser.parse_args()
 
-    set_torch_threads(args.threads)
-    engine = load_engine(args.model)
+    engine = load_engine(args.model, threads=args.threads)
     history = engine.config.obs_history
     rng = np.random.default_rng(0)
     frame = {

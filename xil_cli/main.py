@@ -1,4 +1,4 @@
-"""``xil demos | train | serve | eval | info``."""
+"""``xil demos | train | export | serve | eval | info``."""
 
 from __future__ import annotations
 
@@ -93,6 +93,20 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    from xil_server.export.onnx import export_model
+
+    report = export_model(args.model, args.out, opset=args.opset, tolerance=args.tolerance)
+    diffs = ", ".join(
+        f"{k.replace('steps_', '')} steps {v:.2e}" for k, v in report.max_abs_diff.items()
+    )
+    print(
+        f"xil export: {args.model} -> {report.out} (opset {report.opset}); parity max abs "
+        f"action difference: {diffs} (tolerance {report.tolerance:g})"
+    )
+    return 0
+
+
 def _info(args: argparse.Namespace) -> int:
     from google.protobuf.json_format import MessageToDict
 
@@ -143,7 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default=None, help="model name clients use (default: directory name)")
     p.add_argument("--device", default="cpu")
     p.add_argument(
-        "--threads", type=int, default=1, help="torch intra-op threads (default 1; see README)"
+        "--threads", type=int, default=1, help="runtime intra-op threads (default 1; see README)"
     )
     p.add_argument(
         "--ready-file", type=Path, default=None, help="write the bound port here once serving"
@@ -164,6 +178,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", type=Path, default=None, help="write the JSON report here")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_eval)
+
+    p = sub.add_parser("export", help="export a checkpoint to ONNX (served without torch)")
+    p.add_argument("--model", type=Path, required=True, help="checkpoint directory")
+    p.add_argument("--out", type=Path, required=True, help="exported model directory")
+    p.add_argument("--opset", type=int, default=17)
+    p.add_argument("--tolerance", type=float, default=1e-4, help="max abs action difference")
+    p.set_defaults(func=_export)
 
     p = sub.add_parser("info", help="print a server's GetPolicyInfo")
     p.add_argument("--server", default="127.0.0.1:50051")

@@ -49,6 +49,8 @@ class CheckpointMeta(BaseModel):
     spec: PolicySpec
     provenance: dict[str, Any] = {}
     evaluation: dict[str, Any] | None = None
+    # Set in ONNX exports: opset, parity tolerance and the measured max abs differences.
+    export: dict[str, Any] | None = None
 
 
 @dataclass

@@ -14,8 +14,16 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from xil_server.checkpoint import WEIGHTS_FILE, CheckpointError, CheckpointMeta, load_checkpoint
+from xil_server.checkpoint import (
+    WEIGHTS_FILE,
+    CheckpointError,
+    CheckpointMeta,
+    load_checkpoint,
+    load_meta,
+    load_normalizer,
+)
 from xil_server.normalization import Normalizer
+from xil_server.runtime.onnx_runtime import ENCODE_FILE
 from xil_server.samplers import make_plan, request_noise, run_plan, step_range
 
 
@@ -78,12 +86,27 @@ class PolicyEngine:
         return Prediction(actions, n_steps, (time.perf_counter() - start) * 1e3)
 
 
-def load_engine(path: Path, device: str = "cpu") -> PolicyEngine:
-    """Load a model directory: a torch checkpoint (``model.safetensors``)."""
+def load_engine(path: Path, device: str = "cpu", threads: int | None = None) -> PolicyEngine:
+    """Load a model directory, either format: an ONNX export (``encode.onnx``, served by
+    onnxruntime without torch) or a torch checkpoint (``model.safetensors``).
+
+    ``threads``: intra-op threads of the runtime (None: the runtime's default).
+    """
     path = Path(path)
+    if not path.is_dir():
+        raise CheckpointError(f"{path}: not a model directory")
+    if (path / ENCODE_FILE).exists():
+        from xil_server.runtime.onnx_runtime import OnnxRuntime
+
+        meta = load_meta(path)
+        normalizer = load_normalizer(path, meta.spec)
+        return PolicyEngine(OnnxRuntime(path, threads), meta, normalizer)
     if (path / WEIGHTS_FILE).exists():
         from xil_server.runtime.torch_runtime import TorchRuntime
 
         ckpt = load_checkpoint(path)
-        return PolicyEngine(TorchRuntime.from_checkpoint(ckpt, device), ckpt.meta, ckpt.normalizer)
-    raise CheckpointError(f"{path}: no {WEIGHTS_FILE} found (not a model directory?)")
+        runtime = TorchRuntime.from_checkpoint(ckpt, device, threads)
+        return PolicyEngine(runtime, ckpt.meta, ckpt.normalizer)
+    raise CheckpointError(
+        f"{path}: neither {WEIGHTS_FILE} (torch checkpoint) nor {ENCODE_FILE} (ONNX export)"
+    )

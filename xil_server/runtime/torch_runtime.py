@@ -46,7 +46,11 @@ class TorchRuntime:
         self.policy = policy.to(self.device).eval()
 
     @classmethod
-    def from_checkpoint(cls, ckpt: Checkpoint, device: str = "cpu") -> TorchRuntime:
+    def from_checkpoint(
+        cls, ckpt: Checkpoint, device: str = "cpu", threads: int | None = None
+    ) -> TorchRuntime:
+        if threads is not None:  # process-wide in torch
+            torch.set_num_threads(threads)
         policy = Policy(ckpt.config, ckpt.spec)
         load_weights(policy, ckpt.weights, f"{ckpt.path}/{WEIGHTS_FILE}")
         return cls(policy, device)

@@ -19,15 +19,6 @@ log = logging.getLogger("xil.serve")
 SHIPPED_MODEL = Path(__file__).resolve().parents[2] / "models" / "lift-state-beso"
 
 
-def set_torch_threads(threads: int) -> None:
-    """Only where torch is already imported or importable: the ONNX path must not need it."""
-    try:
-        import torch
-    except ImportError:
-        return
-    torch.set_num_threads(threads)
-
-
 def default_model_dir() -> Path:
     return Path(os.environ.get("XIL_MODEL", SHIPPED_MODEL))
 
@@ -43,13 +34,11 @@ def serve(
     ready_file: Path | None = None,
     threads: int | None = 1,
 ) -> None:
-    """``threads``: torch intra-op threads. 1 by default: at batch 1 a second thread gains
+    """``threads``: the runtime's intra-op threads. 1 by default: at batch 1 a second thread gains
     little, and when a simulator or another process shares the cores, spinning threads are
     several times slower (see benchmarks/serve_overhead.py). None keeps torch's default."""
-    if threads is not None:
-        set_torch_threads(threads)
     path = Path(model) if model is not None else default_model_dir()
-    engine = load_engine(path, device=device)
+    engine = load_engine(path, device=device, threads=threads)
     model_name = name or engine.meta.name
     server, bound, health_servicer = build_server(
         {model_name: engine}, f"{host}:{port}", limits=limits

@@ -1,0 +1,177 @@
+"""ONNX export: parity for every registered combination, and serving an export in a process
+where importing torch fails, through the real gRPC server."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+
+from clients.client import PolicyClient, PolicyError
+from tests.conftest import ROOT, SPEC, observation, write_model
+from tests.test_policy_contract import COMBOS, combo
+from xil import tensors
+from xil.v1 import policy_pb2 as pb
+from xil.v1 import policy_pb2_grpc as pb_grpc
+from xil_server.checkpoint import CONFIG_FILE, read_json
+from xil_server.export.onnx import ExportError, export_model
+from xil_server.runtime.engine import load_engine
+from xil_server.serving.service import build_server
+
+# Run in the server subprocess: any import of torch fails, as on a torch-free machine.
+BLOCK_TORCH = """
+import importlib.abc, sys
+class _NoTorch(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" or name.startswith("torch."):
+            raise ImportError("torch is not available in this process (test)")
+sys.meta_path.insert(0, _NoTorch())
+from xil_cli.main import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize(("backbone", "architecture", "head"), COMBOS)
+def test_export_parity_for_every_combination(
+    tmp_path: Path, backbone: str, architecture: str, head: str
+) -> None:
+    cfg = combo(backbone, architecture, head)
+    model = write_model(tmp_path / "m", cfg)
+    report = export_model(model, tmp_path / "onnx")
+    assert set(report.max_abs_diff) == {"steps_1", "steps_4", "steps_16"}  # 1, default, max
+    assert max(report.max_abs_diff.values()) <= 1e-4
+    exported = load_engine(tmp_path / "onnx")
+    assert exported.runtime.name == "onnxruntime"
+    torch_engine = load_engine(model)
+    obs = observation(SPEC, (5, cfg.obs_history), seed=3)  # a batch size never exported
+    for steps in (1, 4, 16):
+        a = torch_engine.predict(obs, steps, [np.random.default_rng(i) for i in range(5)])
+        b = exported.predict(obs, steps, [np.random.default_rng(i) for i in range(5)])
+        np.testing.assert_allclose(a.actions, b.actions, atol=1e-4)
+    meta = read_json(tmp_path / "onnx" / CONFIG_FILE)
+    assert meta["export"]["opset"] == 17 and meta["export"]["tolerance"] == 1e-4
+
+
+def test_export_refuses_above_tolerance_and_writes_nothing(tmp_path: Path) -> None:
+    model = write_model(tmp_path / "m", combo(*COMBOS[0]))
+    with pytest.raises(ExportError, match="exceeds the tolerance"):
+        export_model(model, tmp_path / "onnx", tolerance=0.0)
+    assert not (tmp_path / "onnx").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["m"]  # no temporary leftovers
+
+
+# --------------------------------------------------------------------------- torch-free serving
+
+
+@pytest.fixture(scope="module")
+def exported(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("export") / "tiny-onnx"
+    export_model(tiny_model, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def torch_free_server(exported: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    ready = tmp_path_factory.mktemp("ready") / "port"
+    cmd = [sys.executable, "-c", BLOCK_TORCH, "serve", "--model", str(exported), "--port", "0"]
+    proc = subprocess.Popen(
+        [*cmd, "--name", "tiny", "--ready-file", str(ready)],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    deadline = time.monotonic() + 60
+    while not ready.exists():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError(
+                f"torch-free server did not start:\n{proc.communicate()[0].decode()}"
+            )
+        time.sleep(0.05)
+    yield f"127.0.0.1:{ready.read_text().strip()}"
+    proc.terminate()
+    assert proc.wait(timeout=30) == 0
+
+
+def test_the_blocker_really_blocks_torch() -> None:
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            BLOCK_TORCH.replace("from xil_cli.main import main", "import torch"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode != 0 and "torch is not available" in out.stderr
+
+
+@pytest.fixture(scope="module")
+def torch_server(tiny_model: Path) -> Iterator[str]:
+    srv, port, _ = build_server({"tiny": load_engine(tiny_model)}, "127.0.0.1:0")
+    srv.start()
+    yield f"127.0.0.1:{port}"
+    srv.stop(0).wait()
+
+
+def test_torch_free_info(torch_free_server: str, torch_server: str) -> None:
+    with PolicyClient(torch_free_server) as onnx, PolicyClient(torch_server) as ref:
+        a, b = onnx.info, ref.info
+    assert a.runtime == "onnxruntime" and b.runtime == "torch"
+    for field in ("observations", "action_dim", "chunk_length", "obs_history", "components"):
+        assert getattr(a, field) == getattr(b, field), field
+    steps = ("min_denoising_steps", "max_denoising_steps", "default_denoising_steps")
+    assert [getattr(a, f) for f in steps] == [getattr(b, f) for f in steps]
+
+
+@pytest.mark.parametrize("steps", [1, 4, 16])
+def test_torch_free_predict_and_stream_match_torch(
+    torch_free_server: str, torch_server: str, steps: int
+) -> None:
+    window = observation(SPEC, (2,), seed=1)
+    frames = [observation(SPEC, seed=i) for i in range(3)]
+    results = []
+    for target in (torch_free_server, torch_server):
+        with PolicyClient(target) as client:
+            chunk = client.predict(window, steps=steps, seed=9).actions
+            with client.session(steps=steps, seed=4) as session:
+                streamed = [session.step(f).actions for f in frames]  # type: ignore[union-attr]
+        results.append((chunk, streamed))
+    (onnx_chunk, onnx_stream), (torch_chunk, torch_stream) = results
+    np.testing.assert_allclose(onnx_chunk, torch_chunk, atol=1e-4)
+    for a, b in zip(onnx_stream, torch_stream, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-4)
+
+
+def _refusals(target: str) -> list[tuple[grpc.StatusCode, str]]:
+    stub = pb_grpc.PolicyServiceStub(grpc.insecure_channel(target))
+    good = tensors.encode_map(observation(SPEC, (2,)))
+    bad_shape = dict(good, eef_pos=tensors.encode(np.zeros((2, 4), np.float32)))
+    bad_bytes = dict(good, gripper=pb.Tensor(dtype="float32", shape=[2, 2], data=b"\0"))
+    requests = [
+        pb.PredictRequest(observations=bad_shape),
+        pb.PredictRequest(observations=bad_bytes),
+        pb.PredictRequest(observations=good, options=pb.RequestOptions(denoising_steps=0)),
+        pb.PredictRequest(observations=good, options=pb.RequestOptions(denoising_steps=17)),
+        pb.PredictRequest(observations=good, options=pb.RequestOptions(model="other")),
+    ]
+    out = []
+    for request in requests:
+        with pytest.raises(grpc.RpcError) as info:
+            stub.Predict(request, timeout=10)
+        out.append((info.value.code(), info.value.details()))
+    return out
+
+
+def test_torch_free_errors_are_the_same(torch_free_server: str, torch_server: str) -> None:
+    assert _refusals(torch_free_server) == _refusals(torch_server)
+    with PolicyClient(torch_free_server) as client, pytest.raises(PolicyError):
+        client.predict(observation(SPEC, (2,)), steps=99)

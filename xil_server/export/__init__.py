@@ -1,0 +1,1 @@
+"""ONNX export of a checkpoint into a torch-free model directory."""

@@ -1,0 +1,169 @@
+"""Export a checkpoint as two ONNX graphs, ``encode`` and ``denoise``, and check parity.
+
+The exported directory holds ``encode.onnx`` (observations -> context), ``denoise.onnx``
+(context, noisy actions, noise level -> prediction), ``config.json`` (the checkpoint's config,
+spec and provenance plus an ``export`` record: opset, tolerance, measured parity) and
+``normalizer.safetensors``. Both graphs have a dynamic batch axis. Before anything is written
+the exporter runs the torch and onnxruntime engines on the same observations and the same
+noise, at 1, the default and the maximum number of steps, and at a batch size other than the
+example's (dynamic axes can be frozen silently), and refuses above the tolerance.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from xil_server.checkpoint import (
+    CONFIG_FILE,
+    NORMALIZER_FILE,
+    Checkpoint,
+    CheckpointMeta,
+    load_checkpoint,
+)
+from xil_server.normalization import Normalizer
+from xil_server.policy import Policy
+from xil_server.runtime.engine import PolicyEngine
+from xil_server.runtime.onnx_runtime import DENOISE_FILE, ENCODE_FILE, OnnxRuntime
+from xil_server.runtime.torch_runtime import TorchRuntime
+
+DEFAULT_OPSET = 17
+DEFAULT_TOLERANCE = 1e-4
+EXAMPLE_BATCH = 2  # not 1: an example batch of 1 can freeze the batch axis (FACTS.md)
+CHECK_BATCH = 3
+
+
+class ExportError(ValueError):
+    """The exported graphs do not reproduce the torch model within the tolerance."""
+
+
+class _Encode(nn.Module):
+    """Positional inputs, one per observation key, for the exporter."""
+
+    def __init__(self, policy: Policy, keys: list[str]) -> None:
+        super().__init__()
+        self.policy = policy
+        self.keys = keys
+
+    def forward(self, *obs: torch.Tensor) -> torch.Tensor:
+        return self.policy.encode(dict(zip(self.keys, obs, strict=True)))
+
+
+class _Denoise(nn.Module):
+    def __init__(self, policy: Policy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, context: torch.Tensor, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
+        return self.policy.denoise(context, x, level)
+
+
+def example_observations(
+    meta: CheckpointMeta, normalizer: Normalizer, batch: int, seed: int = 0
+) -> dict[str, np.ndarray]:
+    """Raw observations spread like the training data: (B, T, *frame) per key."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for o in meta.spec.observations:
+        shape = (batch, meta.policy.obs_history, *o.shape)
+        if np.issubdtype(np.dtype(o.dtype), np.floating):
+            affine = normalizer.observations[o.name]
+            out[o.name] = (rng.standard_normal(shape) * affine.scale + affine.shift).astype(o.dtype)
+        else:
+            out[o.name] = rng.integers(0, 256, shape).astype(o.dtype)
+    return out
+
+
+def _export_graphs(policy: Policy, ckpt: Checkpoint, out: Path, opset: int) -> None:
+    keys = [o.name for o in ckpt.spec.observations]
+    obs = ckpt.normalizer.normalize_observations(
+        example_observations(ckpt.meta, ckpt.normalizer, EXAMPLE_BATCH)
+    )
+    obs_t = tuple(torch.from_numpy(np.array(obs[k])) for k in keys)
+    batch_axis = {0: "batch"}
+    # The TorchScript exporter is deprecated in favour of the dynamo one, which needs the
+    # onnxscript package and, for some backbones, freezes the sequence length (FACTS.md).
+    # The parity check below is what vouches for the graphs, whichever exporter made them.
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        context = policy.encode(dict(zip(keys, obs_t, strict=True)))
+        torch.onnx.export(
+            _Encode(policy, keys), obs_t, str(out / ENCODE_FILE),
+            input_names=keys, output_names=["context"], opset_version=opset, dynamo=False,
+            dynamic_axes={**{k: batch_axis for k in keys}, "context": batch_axis},
+        )  # fmt: skip
+        x = torch.randn(EXAMPLE_BATCH, ckpt.config.chunk, ckpt.spec.action_dim)
+        level = torch.zeros(EXAMPLE_BATCH)
+        torch.onnx.export(
+            _Denoise(policy), (context, x, level), str(out / DENOISE_FILE),
+            input_names=["context", "x", "level"], output_names=["prediction"],
+            opset_version=opset, dynamo=False,
+            dynamic_axes={"context": batch_axis, "x": batch_axis, "level": batch_axis,
+                          "prediction": batch_axis},
+        )  # fmt: skip
+
+
+def parity(
+    torch_engine: PolicyEngine, onnx_engine: PolicyEngine, seed: int = 0
+) -> dict[str, float]:
+    """Max abs action difference for the same observations and noise, per step count."""
+    obs = example_observations(torch_engine.meta, torch_engine.normalizer, CHECK_BATCH, seed)
+    steps = sorted({1, torch_engine.steps.default, torch_engine.steps.max})
+    result = {}
+    for n in steps:
+        rngs = lambda: [np.random.default_rng(seed + b) for b in range(CHECK_BATCH)]  # noqa: E731
+        a = torch_engine.predict(obs, n, rngs()).actions
+        b = onnx_engine.predict(obs, n, rngs()).actions
+        result[f"steps_{n}"] = float(np.max(np.abs(a - b)))
+    return result
+
+
+@dataclass
+class ExportReport:
+    out: Path
+    opset: int
+    max_abs_diff: dict[str, float]
+    tolerance: float
+
+
+def export_model(
+    model: Path,
+    out: Path,
+    opset: int = DEFAULT_OPSET,
+    tolerance: float = DEFAULT_TOLERANCE,
+) -> ExportReport:
+    ckpt = load_checkpoint(model)
+    torch_runtime = TorchRuntime.from_checkpoint(ckpt)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        _export_graphs(torch_runtime.policy, ckpt, tmp, opset)
+        shutil.copy(Path(model) / NORMALIZER_FILE, tmp / NORMALIZER_FILE)
+        torch_engine = PolicyEngine(torch_runtime, ckpt.meta, ckpt.normalizer)
+        onnx_engine = PolicyEngine(OnnxRuntime(tmp), ckpt.meta, ckpt.normalizer)
+        diffs = parity(torch_engine, onnx_engine)
+        worst = max(diffs.values())
+        if not worst <= tolerance:
+            raise ExportError(
+                f"ONNX parity check failed: max abs action difference {worst:.3g} exceeds "
+                f"the tolerance {tolerance:g} ({diffs}); nothing was written to {out}"
+            )
+        record = {"opset": opset, "tolerance": tolerance, "max_abs_diff": diffs,
+                  "source": str(model), "check_batch": CHECK_BATCH}  # fmt: skip
+        meta = ckpt.meta.model_copy(update={"export": record})
+        (tmp / CONFIG_FILE).write_text(meta.model_dump_json(indent=2) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return ExportReport(out, opset, diffs, tolerance)

@@ -1,0 +1,59 @@
+"""The onnxruntime runtime: the two exported graphs, numpy in and out. Imports no torch."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from xil_server.checkpoint import CheckpointError
+
+ENCODE_FILE = "encode.onnx"
+DENOISE_FILE = "denoise.onnx"
+
+
+def session_options(threads: int | None):  # -> onnxruntime.SessionOptions
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    if threads is not None:
+        opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    # Spinning threads steal the core a simulator or another model needs (FACTS.md).
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return opts
+
+
+class OnnxRuntime:
+    name = "onnxruntime"
+
+    def __init__(self, path: Path, threads: int | None = 1) -> None:
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise CheckpointError(
+                f"{path}: an ONNX model needs onnxruntime (pip install 'xil-server[onnx]')"
+            ) from None
+        opts = session_options(threads)
+        self.sessions = {}
+        for file in (ENCODE_FILE, DENOISE_FILE):
+            full = Path(path) / file
+            if not full.is_file():
+                raise CheckpointError(f"{full}: missing")
+            try:
+                self.sessions[file] = ort.InferenceSession(
+                    str(full), opts, providers=["CPUExecutionProvider"]
+                )
+            except Exception as err:  # onnxruntime raises its own untyped errors
+                raise CheckpointError(f"{full}: not a loadable ONNX graph ({err})") from None
+        self.encode_inputs = [i.name for i in self.sessions[ENCODE_FILE].get_inputs()]
+
+    def encode(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        feeds = {name: np.ascontiguousarray(obs[name]) for name in self.encode_inputs}
+        return self.sessions[ENCODE_FILE].run(None, feeds)[0]
+
+    def denoise(self, context: np.ndarray, x: np.ndarray, level: np.ndarray) -> np.ndarray:
+        feeds = {"context": context, "x": x, "level": level}
+        return self.sessions[DENOISE_FILE].run(None, feeds)[0]
