@@ -35,6 +35,23 @@ SPEC = PolicySpec(
     task="Test",
 )
 
+# SPEC plus two small RGB cameras, for the image encoders.
+VISION_SPEC = SPEC.model_copy(
+    update={
+        "observations": (
+            *SPEC.observations,
+            ObservationSpec(name="agentview", shape=(32, 32, 3), dtype="uint8"),
+            ObservationSpec(name="wrist", shape=(32, 32, 3), dtype="uint8"),
+        )
+    }
+)
+
+# One example config per registered encoder type, over VISION_SPEC's keys.
+ENCODER_EXAMPLES: dict[str, dict[str, object]] = {
+    "state": {"type": "state", "keys": ["eef_pos", "gripper", "hinge"], "hidden_dim": 32},
+    "resnet": {"type": "resnet", "keys": ["agentview", "wrist"], "depth": 18, "shared": False},
+}
+
 
 def tiny_config(**overrides: object) -> PolicyConfig:
     base: dict[str, object] = {
@@ -65,7 +82,7 @@ def fake_data(
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     rng = np.random.default_rng(seed)
     obs = {
-        o.name: rng.normal(size=(n, *o.shape)).astype(np.float32) * 3 + 1 for o in spec.observations
+        k: v * 3 + 1 if v.dtype.kind == "f" else v for k, v in observation(spec, (n,), seed).items()
     }
     actions = rng.uniform(-1, 1, size=(n, spec.action_dim)).astype(np.float32)
     actions[:, 3] = 0.0  # a constant dimension, as in the scripted expert's data
@@ -101,8 +118,17 @@ def tiny_engine(tiny_model: Path) -> PolicyEngine:
 def observation(
     spec: PolicySpec, lead: tuple[int, ...] = (), seed: int = 0
 ) -> dict[str, np.ndarray]:
+    """Random observations: normal floats (the server tests rely on their exact values),
+    uniform uint8 images."""
     rng = np.random.default_rng(seed)
-    return {o.name: rng.normal(size=lead + o.shape).astype(o.dtype) for o in spec.observations}
+    out = {}
+    for o in spec.observations:
+        shape = lead + o.shape
+        if o.dtype == "uint8":
+            out[o.name] = rng.integers(0, 256, shape, dtype=np.uint8)
+        else:
+            out[o.name] = rng.normal(size=shape).astype(o.dtype)
+    return out
 
 
 @pytest.fixture(scope="session")

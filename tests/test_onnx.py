@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from clients.client import PolicyClient, PolicyError
-from tests.conftest import ROOT, SPEC, observation, write_model
-from tests.test_policy_contract import COMBOS, combo
+from tests.conftest import ROOT, SPEC, VISION_SPEC, observation, write_model
+from tests.test_policy_contract import COMBOS, ENCODER_TYPES, combo, encoder_config
 from xil import tensors
 from xil.v1 import policy_pb2 as pb
 from xil.v1 import policy_pb2_grpc as pb_grpc
@@ -57,6 +57,17 @@ def test_export_parity_for_every_combination(
         np.testing.assert_allclose(a.actions, b.actions, atol=1e-4)
     meta = read_json(tmp_path / "onnx" / CONFIG_FILE)
     assert meta["export"]["opset"] == 17 and meta["export"]["tolerance"] == 1e-4
+
+
+@pytest.mark.parametrize("encoder", ENCODER_TYPES)
+def test_export_parity_for_every_encoder(tmp_path: Path, encoder: str) -> None:
+    model = write_model(tmp_path / "m", encoder_config(encoder), VISION_SPEC)
+    report = export_model(model, tmp_path / "onnx")
+    assert max(report.max_abs_diff.values()) <= 1e-4, report.max_abs_diff
+    obs = observation(VISION_SPEC, (4, 2), seed=5)
+    a = load_engine(model).predict(obs, 4, [np.random.default_rng(i) for i in range(4)])
+    b = load_engine(tmp_path / "onnx").predict(obs, 4, [np.random.default_rng(i) for i in range(4)])
+    np.testing.assert_allclose(a.actions, b.actions, atol=1e-4)
 
 
 def test_export_refuses_above_tolerance_and_writes_nothing(tmp_path: Path) -> None:

@@ -10,7 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import SPEC, fake_data, observation, tiny_config, write_model
+from tests.conftest import (
+    ENCODER_EXAMPLES,
+    SPEC,
+    VISION_SPEC,
+    fake_data,
+    observation,
+    tiny_config,
+    write_model,
+)
 from xil_server.architectures import ARCHITECTURES
 from xil_server.backbones import BACKBONES
 from xil_server.config import PolicyConfig
@@ -40,6 +48,63 @@ COMBOS = [(b, a, h) for b in BACKBONE_TYPES for a in ARCHITECTURE_TYPES for h in
 
 def test_every_axis_has_members() -> None:
     assert ENCODER_TYPES and BACKBONE_TYPES and ARCHITECTURE_TYPES and HEAD_TYPES
+    assert set(ENCODER_TYPES) == set(ENCODER_EXAMPLES), "add an example for each new encoder"
+
+
+def encoder_config(encoder: str) -> PolicyConfig:
+    return tiny_config(encoders=[ENCODER_EXAMPLES[encoder]])
+
+
+def torch_obs(spec, lead: tuple[int, ...], seed: int = 0) -> dict[str, torch.Tensor]:  # type: ignore[no-untyped-def]
+    return {k: torch.from_numpy(v) for k, v in observation(spec, lead, seed).items()}
+
+
+@pytest.mark.parametrize("encoder", ENCODER_TYPES)
+def test_encoder_declares_its_tokens(encoder: str) -> None:
+    cfg = encoder_config(encoder)
+    policy = Policy(cfg, VISION_SPEC)
+    (enc,) = policy.encoders
+    tokens = enc(torch_obs(VISION_SPEC, (3, cfg.obs_history)))
+    assert tokens.shape == (3, enc.n_tokens, cfg.dim)  # declared, not discovered
+    pred = policy.denoise(
+        policy.encode(torch_obs(VISION_SPEC, (3, cfg.obs_history))),
+        torch.randn(3, cfg.chunk, 7),
+        torch.zeros(3),
+    )
+    assert pred.shape == (3, cfg.chunk, 7)
+
+
+@pytest.mark.parametrize("encoder", ENCODER_TYPES)
+def test_encoder_training_steps_reduce_loss(encoder: str) -> None:
+    torch.manual_seed(0)
+    cfg = encoder_config(encoder)
+    policy = Policy(cfg, VISION_SPEC)
+    obs = torch_obs(VISION_SPEC, (8, cfg.obs_history))
+    actions = torch.rand(8, cfg.chunk, 7) * 2 - 1
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+
+    def mean_loss() -> float:
+        torch.manual_seed(123)
+        with torch.no_grad():
+            return float(np.mean([policy.loss(obs, actions).item() for _ in range(4)]))
+
+    before = mean_loss()
+    for _ in range(30):
+        loss = policy.loss(obs, actions)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert mean_loss() < 0.8 * before
+
+
+@pytest.mark.parametrize("encoder", ENCODER_TYPES)
+def test_encoder_save_load_reproduces_actions(tmp_path: Path, encoder: str) -> None:
+    cfg = encoder_config(encoder)
+    path = write_model(tmp_path / "m", cfg, VISION_SPEC)
+    obs = observation(VISION_SPEC, (2, cfg.obs_history))
+    a = load_engine(path).predict(obs, 4, [np.random.default_rng(s) for s in (1, 2)])
+    b = load_engine(path).predict(obs, 4, [np.random.default_rng(s) for s in (1, 2)])
+    np.testing.assert_array_equal(a.actions, b.actions)
 
 
 @pytest.mark.parametrize(("backbone", "architecture", "head"), COMBOS)

@@ -57,7 +57,17 @@ class StateEncoderConfig(Strict):
     dropout: float = Field(0.0, ge=0.0, lt=1.0)
 
 
-EncoderConfig = Annotated[StateEncoderConfig, Field(discriminator="type")]
+class ResNetEncoderConfig(Strict):
+    """RGB cameras, (H, W, 3) uint8 per frame: ResNet trunk -> one token per camera per frame."""
+
+    type: Literal["resnet"] = "resnet"
+    keys: tuple[str, ...] = Field(min_length=1)
+    depth: Literal[18, 34] = 18
+    norm: Literal["group", "batch"] = "group"
+    shared: bool = Field(False, description="one trunk for every camera")
+
+
+EncoderConfig = Annotated[StateEncoderConfig | ResNetEncoderConfig, Field(discriminator="type")]
 
 # --------------------------------------------------------------------------- backbones
 

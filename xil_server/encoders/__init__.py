@@ -6,10 +6,12 @@ sized without a dummy forward pass. Builders: ``(cfg, spec, dim, obs_history)``.
 
 from __future__ import annotations
 
-from xil_server.config import StateEncoderConfig
+from xil_server.config import ResNetEncoderConfig, StateEncoderConfig
+from xil_server.encoders.resnet import ResNetEncoder
 from xil_server.encoders.state import StateEncoder
 from xil_server.interfaces import ObservationEncoder
 from xil_server.registry import Registry
 
 ENCODERS: Registry[ObservationEncoder] = Registry("encoder")
 ENCODERS.register(StateEncoderConfig, StateEncoder)
+ENCODERS.register(ResNetEncoderConfig, ResNetEncoder)

@@ -91,8 +91,11 @@ def _export_graphs(policy: Policy, ckpt: Checkpoint, out: Path, opset: int) -> N
     # The TorchScript exporter is deprecated in favour of the dynamo one, which needs the
     # onnxscript package and, for some backbones, freezes the sequence length (FACTS.md).
     # The parity check below is what vouches for the graphs, whichever exporter made them.
+    # Tracer warnings (shape-dependent Python values, e.g. in GroupNorm) are covered the same
+    # way: parity is checked at a batch size other than the example's.
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
         context = policy.encode(dict(zip(keys, obs_t, strict=True)))
         torch.onnx.export(
             _Encode(policy, keys), obs_t, str(out / ENCODE_FILE),

@@ -1,0 +1,120 @@
+"""torch eager vs onnxruntime, side by side, for the shipped model and a paper-sized one.
+
+For each model: export it to ONNX (a temporary directory), load both runtimes with the same
+thread count, then alternate one torch and one onnxruntime ``PolicyEngine.predict`` on the same
+observations at batch 1 and batch 16. Whole predictions are timed (normalization, encoder,
+every denoising step), not single graph calls. Prints a table and, last, one JSON line.
+
+The paper-sized model (embedding 256, 8 decoder-only layers, two 128 px RGB cameras through
+separate ResNet-18 trunks, plus the Lift state) has random weights: latency does not depend
+on them.
+
+    python benchmarks/runtimes.py [--threads 2] [--seconds 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, save_checkpoint
+from xil_server.config import ObservationSpec, PolicyConfig, PolicySpec
+from xil_server.export.onnx import example_observations, export_model
+from xil_server.normalization import Normalizer
+from xil_server.runtime.engine import PolicyEngine, load_engine
+from xil_server.serving.server import default_model_dir
+
+STATE = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "cube_pos": 3}
+
+
+def paper_sized_model(out: Path) -> Path:
+    import torch
+
+    from xil_server.policy import Policy
+
+    cams = ("agentview_image", "robot0_eye_in_hand_image")
+    observations = [ObservationSpec(name=k, shape=(d,)) for k, d in STATE.items()]
+    observations += [ObservationSpec(name=c, shape=(128, 128, 3), dtype="uint8") for c in cams]
+    spec = PolicySpec(observations=tuple(observations), action_dim=7, task="Lift")
+    config = PolicyConfig.model_validate(
+        {
+            "dim": 256,
+            "encoders": [
+                {"type": "resnet", "keys": list(cams), "depth": 18},
+                {"type": "state", "keys": list(STATE)},
+            ],
+            "backbone": {"type": "transformer", "n_heads": 8},
+            "architecture": {"type": "decoder_only", "n_layers": 8},
+        }
+    )
+    torch.manual_seed(0)
+    policy = Policy(config, spec)
+    rng = np.random.default_rng(0)
+    stats = {k: rng.normal(size=(64, d)).astype(np.float32) for k, d in STATE.items()}
+    normalizer = Normalizer.fit(stats, rng.uniform(-1, 1, (64, 7)), config.normalization)
+    meta = CheckpointMeta(
+        format_version=FORMAT_VERSION, name="paper-sized", policy=config, spec=spec
+    )
+    weights = {k: v.numpy() for k, v in policy.state_dict().items()}
+    return save_checkpoint(out, meta, weights, normalizer)
+
+
+def time_pair(
+    engines: dict[str, PolicyEngine], batch: int, seconds: float, min_runs: int = 5
+) -> dict[str, list[float]]:
+    any_engine = next(iter(engines.values()))
+    obs = example_observations(any_engine.meta, any_engine.normalizer, batch)
+    rngs = [np.random.default_rng(i) for i in range(batch)]
+    for engine in engines.values():  # warm-up
+        engine.predict(obs, None, rngs)
+    times: dict[str, list[float]] = {name: [] for name in engines}
+    start = time.perf_counter()
+    while len(times["torch"]) < min_runs or time.perf_counter() - start < seconds:
+        for name, engine in engines.items():
+            t0 = time.perf_counter()
+            engine.predict(obs, None, rngs)
+            times[name].append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--threads", type=int, default=2, help="intra-op threads, both runtimes")
+    parser.add_argument("--seconds", type=float, default=4.0, help="per model and batch size")
+    args = parser.parse_args()
+
+    result: dict[str, object] = {"benchmark": "runtimes", "threads": args.threads}
+    print(
+        f"{'model':<16}{'batch':>6}{'torch p50':>12}{'onnx p50':>12}{'onnx/torch':>12}{'runs':>7}"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        models = {
+            "shipped": default_model_dir(),
+            "paper_sized": paper_sized_model(Path(tmp) / "paper-sized"),
+        }
+        for label, path in models.items():
+            export_model(path, Path(tmp) / f"{label}-onnx")
+            engines = {
+                "torch": load_engine(path, threads=args.threads),
+                "onnx": load_engine(Path(tmp) / f"{label}-onnx", threads=args.threads),
+            }
+            result[f"{label}_denoising_steps"] = engines["torch"].steps.default
+            for batch in (1, 16):
+                times = time_pair(engines, batch, args.seconds)
+                t, o = float(np.median(times["torch"])), float(np.median(times["onnx"]))
+                key = f"{label}_b{batch}"
+                result[f"{key}_torch_p50_ms"] = round(t, 3)
+                result[f"{key}_onnx_p50_ms"] = round(o, 3)
+                result[f"{key}_onnx_over_torch_ratio"] = round(o / t, 3)
+                runs = len(times["torch"])
+                print(f"{label:<16}{batch:>6}{t:>10.2f}ms{o:>10.2f}ms{o / t:>12.3f}{runs:>7}")
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,107 @@
+"""RGB encoder: a ResNet-18/34 trunk per camera (shared or separate), one token per camera
+per frame.
+
+Plain torch (torchvision does not import beside the CPU torch build here), with
+torchvision's parameter names (``conv1``, ``bn1``, ``layer1.0.conv1``, ``layer1.0.downsample.0``,
+...), so a torchvision ResNet state_dict loads into the trunk. With ``norm: group`` the norm
+layers are GroupNorm (as in X-IL); their affine weights keep the ``bn*`` names.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from xil_server.config import PolicySpec, ResNetEncoderConfig
+from xil_server.interfaces import ObservationEncoder
+
+_BLOCKS = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def norm_layer(kind: str, channels: int) -> nn.Module:
+    if kind == "group":
+        return nn.GroupNorm(min(32, channels // 4), channels)
+    return nn.BatchNorm2d(channels)
+
+
+class BasicBlock(nn.Module):
+    def __init__(self, c_in: int, c_out: int, stride: int, norm: str) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+        self.bn1 = norm_layer(norm, c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+        self.bn2 = norm_layer(norm, c_out)
+        self.relu = nn.ReLU(inplace=True)
+        self.downsample: nn.Module | None = None
+        if stride != 1 or c_in != c_out:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(c_in, c_out, 1, stride, bias=False), norm_layer(norm, c_out)
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        return self.relu(self.bn2(self.conv2(out)) + identity)
+
+
+class ResNetTrunk(nn.Module):
+    """(N, 3, H, W) float -> (N, 512) after global average pooling."""
+
+    out_dim = 512
+
+    def __init__(self, depth: int, norm: str) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+        self.bn1 = norm_layer(norm, 64)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        widths, c_in = (64, 128, 256, 512), 64
+        for i, (width, n) in enumerate(zip(widths, _BLOCKS[depth], strict=True)):
+            blocks = [BasicBlock(c_in if j == 0 else width, width, 2 if (j == 0 and i) else 1, norm)
+                      for j in range(n)]  # fmt: skip
+            setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
+            c_in = width
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        for i in range(1, 5):  # layer1..layer4: torchvision's names, set in __init__
+            x = getattr(self, f"layer{i}")(x)
+        return x.mean(dim=(2, 3))
+
+
+class ResNetEncoder(ObservationEncoder):
+    """obs[camera] (B, T, H, W, 3) uint8 -> (B, T * n_cameras, D), frame-major."""
+
+    mean: torch.Tensor
+    std: torch.Tensor
+
+    def __init__(
+        self, cfg: ResNetEncoderConfig, spec: PolicySpec, dim: int, obs_history: int
+    ) -> None:
+        super().__init__()
+        self.keys = list(cfg.keys)
+        for key in self.keys:
+            shape = spec.observation(key).shape
+            if len(shape) != 3 or shape[-1] != 3:
+                raise ValueError(f"camera {key!r} must be (H, W, 3) per frame, got {shape}")
+        self.n_tokens = obs_history * len(self.keys)
+        n_trunks = 1 if cfg.shared else len(self.keys)
+        self.trunks = nn.ModuleList(ResNetTrunk(cfg.depth, cfg.norm) for _ in range(n_trunks))
+        self.proj = nn.Linear(ResNetTrunk.out_dim, dim)
+        self.register_buffer(
+            "mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False
+        )
+        self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        tokens = []
+        for i, key in enumerate(self.keys):
+            image = obs[key]
+            b, t = image.shape[:2]
+            x = image.reshape(b * t, *image.shape[2:]).permute(0, 3, 1, 2).float() / 255.0
+            trunk = self.trunks[0 if len(self.trunks) == 1 else i]
+            tokens.append(self.proj(trunk((x - self.mean) / self.std)).view(b, t, -1))
+        # (B, T, n_cameras, D) -> (B, T * n_cameras, D)
+        return torch.stack(tokens, dim=2).flatten(1, 2)
