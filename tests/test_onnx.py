@@ -45,13 +45,14 @@ def test_export_parity_for_every_combination(
     cfg = combo(backbone, architecture, head)
     model = write_model(tmp_path / "m", cfg)
     report = export_model(model, tmp_path / "onnx")
-    assert set(report.max_abs_diff) == {"steps_1", "steps_4", "steps_16"}  # 1, default, max
-    assert max(report.max_abs_diff.values()) <= 1e-4
     exported = load_engine(tmp_path / "onnx")
     assert exported.runtime.name == "onnxruntime"
+    edges = sorted({exported.steps.min, exported.steps.default, exported.steps.max})
+    assert set(report.max_abs_diff) == {f"steps_{n}" for n in edges}  # 1, default, max
+    assert max(report.max_abs_diff.values()) <= 1e-4
     torch_engine = load_engine(model)
     obs = observation(SPEC, (5, cfg.obs_history), seed=3)  # a batch size never exported
-    for steps in (1, 4, 16):
+    for steps in edges:
         a = torch_engine.predict(obs, steps, [np.random.default_rng(i) for i in range(5)])
         b = exported.predict(obs, steps, [np.random.default_rng(i) for i in range(5)])
         np.testing.assert_allclose(a.actions, b.actions, atol=1e-4)

@@ -27,6 +27,7 @@ from xil_server.heads import HEADS
 from xil_server.normalization import Normalizer
 from xil_server.policy import Policy
 from xil_server.runtime.engine import load_engine
+from xil_server.samplers import StepRangeError
 
 # One default-constructible config per registered member (type field only).
 BACKBONE_TYPES = [c.model_fields["type"].default for c in BACKBONES.config_types()]
@@ -35,11 +36,20 @@ HEAD_TYPES = [c.model_fields["type"].default for c in HEADS.config_types()]
 ENCODER_TYPES = [c.model_fields["type"].default for c in ENCODERS.config_types()]
 
 
+# One example per registered head, each allowing up to 16 steps where it has steps.
+HEAD_EXAMPLES: dict[str, dict[str, object]] = {
+    "beso": {"type": "beso", "max_steps": 16},
+    "ddpm": {"type": "ddpm", "train_timesteps": 16},
+    "rf": {"type": "rf", "max_steps": 16},
+    "bc": {"type": "bc"},
+}
+
+
 def combo(backbone: str, architecture: str, head: str) -> PolicyConfig:
     return tiny_config(
         backbone={"type": backbone, **({"n_heads": 2} if backbone == "transformer" else {})},
         architecture={"type": architecture, "n_layers": 2},
-        head={"type": head, "max_steps": 16},
+        head=HEAD_EXAMPLES[head],
     )
 
 
@@ -49,6 +59,7 @@ COMBOS = [(b, a, h) for b in BACKBONE_TYPES for a in ARCHITECTURE_TYPES for h in
 def test_every_axis_has_members() -> None:
     assert ENCODER_TYPES and BACKBONE_TYPES and ARCHITECTURE_TYPES and HEAD_TYPES
     assert set(ENCODER_TYPES) == set(ENCODER_EXAMPLES), "add an example for each new encoder"
+    assert set(HEAD_TYPES) == set(HEAD_EXAMPLES), "add an example for each new head"
 
 
 def encoder_config(encoder: str) -> PolicyConfig:
@@ -152,6 +163,11 @@ def test_save_load_reproduces_actions(
     cfg = combo(backbone, architecture, head)
     path = write_model(tmp_path / "m", cfg)
     obs = observation(SPEC, (2, cfg.obs_history))
+    engine = load_engine(path)
+    if steps > engine.steps.max:  # BC has exactly one step: more is refused, with the range
+        with pytest.raises(StepRangeError, match="1 to 1"):
+            engine.predict(obs, steps)
+        return
     first = load_engine(path).predict(obs, steps, [np.random.default_rng(s) for s in (1, 2)])
     second = load_engine(path).predict(obs, steps, [np.random.default_rng(s) for s in (1, 2)])
     assert first.actions.shape == (2, cfg.chunk, SPEC.action_dim)

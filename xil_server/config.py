@@ -129,7 +129,51 @@ class BesoConfig(Strict):
         return self
 
 
-HeadConfig = Annotated[BesoConfig, Field(discriminator="type")]
+class DDPMConfig(Strict):
+    """DDPM, epsilon prediction. Trained on ``train_timesteps`` noise levels (not the reference
+    code's 4), sampled DDIM-style on any strided subset: the step count stays a choice."""
+
+    type: Literal["ddpm"] = "ddpm"
+    train_timesteps: int = Field(100, ge=1)
+    beta_schedule: Literal["cosine", "linear"] = "cosine"
+    # 0: deterministic DDIM; 1: as much fresh noise per step as ancestral DDPM sampling.
+    eta: float = Field(0.0, ge=0.0, le=1.0)
+    default_steps: int = Field(4, ge=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> DDPMConfig:
+        if self.default_steps > self.train_timesteps:
+            raise ValueError(
+                f"default_steps ({self.default_steps}) exceeds train_timesteps "
+                f"({self.train_timesteps})"
+            )
+        return self
+
+
+class RFConfig(Strict):
+    """Rectified flow / flow matching: x_t = (1 - t) a + t eps, velocity target eps - a,
+    Euler integration from t = 1 to 0."""
+
+    type: Literal["rf"] = "rf"
+    default_steps: int = Field(4, ge=1)
+    max_steps: int = Field(64, ge=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> RFConfig:
+        if self.default_steps > self.max_steps:
+            raise ValueError(
+                f"default_steps ({self.default_steps}) exceeds max_steps ({self.max_steps})"
+            )
+        return self
+
+
+class BCConfig(Strict):
+    """Behaviour cloning: one deterministic regression (MSE); exactly one step."""
+
+    type: Literal["bc"] = "bc"
+
+
+HeadConfig = Annotated[BesoConfig | DDPMConfig | RFConfig | BCConfig, Field(discriminator="type")]
 
 # --------------------------------------------------------------------------- policy
 

@@ -21,7 +21,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from xil_server.config import BesoConfig, HeadConfig
+from xil_server.config import BCConfig, BesoConfig, DDPMConfig, HeadConfig, RFConfig
 
 
 class StepRangeError(ValueError):
@@ -106,20 +106,95 @@ def beso_plan(cfg: BesoConfig, steps: int) -> SamplingPlan:
     )
 
 
+# --------------------------------------------------------------------------- DDPM
+
+
+def ddpm_alphas_cumprod(cfg: DDPMConfig) -> np.ndarray:
+    """alpha-bar_t for t = 0..T-1 (float64), shared by the loss and the sampler."""
+    n = cfg.train_timesteps
+    if cfg.beta_schedule == "linear":
+        betas = np.linspace(1e-4, 0.02, n) * (1000 / n)  # the DDPM paper's, rescaled to T
+    else:  # cosine (Nichol & Dhariwal), betas capped at 0.999
+        f = np.cos((np.arange(n + 1) / n + 0.008) / 1.008 * np.pi / 2) ** 2
+        betas = np.minimum(1 - f[1:] / f[:-1], 0.999)
+    return np.cumprod(1 - betas)
+
+
+def ddpm_timesteps(cfg: DDPMConfig, steps: int) -> np.ndarray:
+    """``steps`` distinct training timesteps, evenly strided from T-1 (noise) down to 0
+    (distinct because steps <= T keeps the stride >= 1)."""
+    return np.round(np.linspace(cfg.train_timesteps - 1, 0, steps)).astype(int)
+
+
+def ddpm_plan(cfg: DDPMConfig, steps: int) -> SamplingPlan:
+    """DDIM (eta 0) / DDPM-like (eta 1) updates on a strided subset, in closed form:
+    x' = sqrt(ab') x0 + sqrt(1 - ab' - s^2) eps + s z with x0 = (x - sqrt(1 - ab) eps) / sqrt(ab).
+    """
+    abar = ddpm_alphas_cumprod(cfg)
+    ts = ddpm_timesteps(cfg, steps)
+    ab = abar[ts]
+    ab_next = np.append(abar[ts[1:]], 1.0)  # after the last step: x0 itself
+    sigma = cfg.eta * np.sqrt((1 - ab_next) / (1 - ab) * (1 - ab / ab_next))
+    ratio = np.sqrt(ab_next / ab)
+    return SamplingPlan(
+        init_scale=1.0,
+        input_scale=np.ones(steps),
+        noise_level=ts / cfg.train_timesteps,
+        x_coef=ratio,
+        pred_coef=np.sqrt(np.maximum(1 - ab_next - sigma**2, 0.0)) - ratio * np.sqrt(1 - ab),
+        noise_coef=sigma,
+    )
+
+
+# --------------------------------------------------------------------------- RF, BC
+
+
+def rf_plan(cfg: RFConfig, steps: int) -> SamplingPlan:
+    """Euler on dx/dt = v from t = 1 (noise) to 0 (actions): x' = x + (t' - t) v."""
+    t = np.linspace(1.0, 0.0, steps + 1)
+    return SamplingPlan(
+        init_scale=1.0,
+        input_scale=np.ones(steps),
+        noise_level=t[:-1],
+        x_coef=np.ones(steps),
+        pred_coef=t[1:] - t[:-1],
+        noise_coef=np.zeros(steps),
+    )
+
+
+def bc_plan(cfg: BCConfig, steps: int) -> SamplingPlan:
+    """One network call on a zero input: the prediction is the action chunk."""
+    zero = np.zeros(1)
+    return SamplingPlan(0.0, zero, zero, zero, np.ones(1), zero)
+
+
 # --------------------------------------------------------------------------- dispatch
 
 
 def step_range(head: HeadConfig) -> StepRange:
+    if isinstance(head, BCConfig):
+        return StepRange(1, 1, 1)
+    if isinstance(head, DDPMConfig):
+        return StepRange(1, head.train_timesteps, head.default_steps)
     return StepRange(1, head.max_steps, head.default_steps)
+
+
+_PLANS: dict[type, Callable[..., SamplingPlan]] = {
+    BesoConfig: beso_plan,
+    DDPMConfig: ddpm_plan,
+    RFConfig: rf_plan,
+    BCConfig: bc_plan,
+}
 
 
 @lru_cache(maxsize=256)
 def make_plan(head: HeadConfig, steps: int) -> SamplingPlan:
     """The plan of ``head`` for ``steps`` (validated); plans are immutable, so cached."""
     step_range(head).check(steps)
-    if isinstance(head, BesoConfig):
-        return beso_plan(head, steps)
-    raise TypeError(f"no sampling plan for head type {type(head).__name__}")
+    plan = _PLANS.get(type(head))
+    if plan is None:
+        raise TypeError(f"no sampling plan for head type {type(head).__name__}")
+    return plan(head, steps)
 
 
 Denoise = Callable[[np.ndarray, np.ndarray], np.ndarray]
