@@ -24,9 +24,9 @@ import numpy as np
 
 from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, save_checkpoint
 from xil_server.config import ObservationSpec, PolicyConfig, PolicySpec
-from xil_server.export.onnx import example_observations, export_model
+from xil_server.export.onnx import export_model
 from xil_server.normalization import Normalizer
-from xil_server.runtime.engine import PolicyEngine, load_engine
+from xil_server.runtime.engine import PolicyEngine, example_observations, load_engine
 from xil_server.serving.server import default_model_dir
 
 STATE = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "cube_pos": 3}

@@ -20,7 +20,8 @@ from xil_server.config import (
 from xil_server.normalization import NormalizationConfig, Normalizer
 from xil_server.policy import Policy
 from xil_server.runtime.engine import PolicyEngine, load_engine
-from xil_server.serving.service import build_server
+from xil_server.serving.config import ServerConfig
+from xil_server.serving.service import PolicyServer
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_MODEL = ROOT / "models" / "lift-state-beso"
@@ -134,7 +135,6 @@ def observation(
 @pytest.fixture(scope="session")
 def server(tiny_engine: PolicyEngine) -> Iterator[str]:
     """A real server on an ephemeral loopback port serving the tiny model."""
-    srv, port, _ = build_server({"tiny": tiny_engine}, "127.0.0.1:0")
-    srv.start()
-    yield f"127.0.0.1:{port}"
-    srv.stop(0).wait()
+    srv = PolicyServer({"tiny": tiny_engine}, ServerConfig(port=0)).start()
+    yield srv.target
+    srv.stop()

@@ -23,7 +23,8 @@ from xil.v1 import policy_pb2_grpc as pb_grpc
 from xil_server.checkpoint import CONFIG_FILE, read_json
 from xil_server.export.onnx import ExportError, export_model
 from xil_server.runtime.engine import load_engine
-from xil_server.serving.service import build_server
+from xil_server.serving.config import ServerConfig
+from xil_server.serving.service import PolicyServer
 
 # Run in the server subprocess: any import of torch fails, as on a torch-free machine.
 BLOCK_TORCH = """
@@ -128,10 +129,9 @@ def test_the_blocker_really_blocks_torch() -> None:
 
 @pytest.fixture(scope="module")
 def torch_server(tiny_model: Path) -> Iterator[str]:
-    srv, port, _ = build_server({"tiny": load_engine(tiny_model)}, "127.0.0.1:0")
-    srv.start()
-    yield f"127.0.0.1:{port}"
-    srv.stop(0).wait()
+    srv = PolicyServer({"tiny": load_engine(tiny_model)}, ServerConfig(port=0)).start()
+    yield srv.target
+    srv.stop()
 
 
 def test_torch_free_info(torch_free_server: str, torch_server: str) -> None:

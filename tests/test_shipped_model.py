@@ -14,16 +14,18 @@ from clients.sim.env import STATE_KEYS, make_env, reset
 from clients.sim.evaluate import EvalConfig, evaluate, run_episode
 from tests.conftest import SHIPPED_MODEL
 from xil_server.runtime.engine import load_engine
+from xil_server.serving.config import ServerConfig
 from xil_server.serving.server import default_model_dir
-from xil_server.serving.service import build_server
+from xil_server.serving.service import PolicyServer
 
 
 @pytest.fixture(scope="module")
 def shipped_server() -> Iterator[str]:
-    srv, port, _ = build_server({"lift-state-beso": load_engine(SHIPPED_MODEL)}, "127.0.0.1:0")
-    srv.start()
-    yield f"127.0.0.1:{port}"
-    srv.stop(0).wait()
+    srv = PolicyServer(
+        {"lift-state-beso": load_engine(SHIPPED_MODEL)}, ServerConfig(port=0)
+    ).start()
+    yield srv.target
+    srv.stop()
 
 
 def test_serve_defaults_to_the_shipped_model() -> None:

@@ -56,18 +56,43 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+# `xil serve` flag -> ServerConfig field (dotted); each flag overrides the --config file.
+SERVE_FLAGS = {
+    "host": "host",
+    "port": "port",
+    "model": "model",
+    "models": "models",
+    "name": "model_name",
+    "default_model": "default_model",
+    "device": "device",
+    "threads": "threads",
+    "max_batch_size": "batching.max_batch_size",
+    "max_wait_ms": "batching.max_wait_ms",
+    "max_sessions": "sessions.max_sessions",
+    "idle_timeout_s": "sessions.idle_timeout_s",
+    "max_message_bytes": "max_message_bytes",
+    "metrics_port": "metrics_port",
+    "token_file": "auth_token_file",
+    "tls_cert": "tls.cert",
+    "tls_key": "tls.key",
+    "tls_client_ca": "tls.client_ca",
+    "drain_s": "drain_s",
+}
+
+
 def _serve(args: argparse.Namespace) -> int:
+    from training.config import parse_value
+    from xil_server.serving.config import load_server_config
     from xil_server.serving.server import serve
 
-    serve(
-        args.model,
-        host=args.host,
-        port=args.port,
-        name=args.name,
-        device=args.device,
-        ready_file=args.ready_file,
-        threads=args.threads,
-    )
+    overrides = {field: getattr(args, flag) for flag, field in SERVE_FLAGS.items()}
+    overrides = {k: str(v) if isinstance(v, Path) else v for k, v in overrides.items()}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r} is not KEY=VALUE")
+        overrides[key] = parse_value(value)
+    serve(load_server_config(args.config, overrides), ready_file=args.ready_file)
     return 0
 
 
@@ -148,16 +173,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_train)
 
-    p = sub.add_parser("serve", help="serve a model over gRPC")
+    p = sub.add_parser("serve", help="serve models over gRPC (flags override --config)")
+    p.add_argument("--config", type=Path, default=None, help="server config file (JSON)")
+    p.add_argument("--model", type=Path, help="one model directory (default: shipped model)")
+    p.add_argument("--models", type=Path, help="model repository: one model per subdirectory")
+    p.add_argument("--name", help="name of the --model for clients (default: its config name)")
+    p.add_argument("--default-model", help="model of requests that name none")
+    p.add_argument("--host", help="default 127.0.0.1")
+    p.add_argument("--port", type=int, help="default 50051; 0 picks a free port")
+    p.add_argument("--device", help="default cpu")
+    p.add_argument("--threads", type=int, help="runtime intra-op threads per model (default 1)")
+    p.add_argument("--max-batch-size", type=int, help="dynamic batching; 1 turns it off")
+    p.add_argument("--max-wait-ms", type=float, help="how long a batch waits to fill (default 0)")
+    p.add_argument("--max-sessions", type=int, help="concurrent StreamActions sessions")
+    p.add_argument("--idle-timeout-s", type=float, help="close sessions silent this long")
+    p.add_argument("--max-message-bytes", type=int, help="gRPC message limit, both directions")
+    p.add_argument("--metrics-port", type=int, help="serve Prometheus /metrics on this port")
+    p.add_argument("--token-file", type=Path, help="accepted bearer tokens, one per line")
+    p.add_argument("--tls-cert", type=Path, help="PEM certificate (enables TLS)")
+    p.add_argument("--tls-key", type=Path, help="PEM private key")
+    p.add_argument("--tls-client-ca", type=Path, help="PEM CA: require client certs (mTLS)")
+    p.add_argument("--drain-s", type=float, help="grace for in-flight work on SIGTERM")
     p.add_argument(
-        "--model", type=Path, default=None, help="model directory (default: shipped model)"
-    )
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=50051)
-    p.add_argument("--name", default=None, help="model name clients use (default: directory name)")
-    p.add_argument("--device", default="cpu")
-    p.add_argument(
-        "--threads", type=int, default=1, help="runtime intra-op threads (default 1; see README)"
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other config field, e.g. --set sessions.max_sessions=8",
     )
     p.add_argument(
         "--ready-file", type=Path, default=None, help="write the bound port here once serving"

@@ -81,7 +81,41 @@ class TransformerConfig(Strict):
     dropout: float = Field(0.0, ge=0.0, lt=1.0)
 
 
-BackboneConfig = Annotated[TransformerConfig, Field(discriminator="type")]
+class MambaConfig(Strict):
+    """Selective state-space mixer (Mamba-1), always causal: a scan runs left to right.
+
+    Size: about ``3 * expand * dim**2`` parameters (in/out projections); at the defaults that
+    is 1.8x the Transformer's ``4 * dim**2``. ``expand`` is the knob for matching parameter
+    counts (``backbones.match_parameters``).
+    """
+
+    type: Literal["mamba"] = "mamba"
+    d_state: int = Field(16, gt=0, description="state size per channel")
+    d_conv: int = Field(4, ge=1, description="causal depthwise conv width")
+    expand: float = Field(2.0, gt=0, description="inner width = expand * dim")
+    dt_rank: int | None = Field(None, gt=0, description="None: ceil(dim / 16)")
+
+
+class XLSTMConfig(Strict):
+    """mLSTM mixer (xLSTM's matrix memory, exponential input gate), always causal; parallel
+    (quadratic) form, exact for the fixed sequence length of a model.
+
+    Size: about ``3 * proj_factor * dim**2`` parameters (up/down projections); at the defaults
+    1.6x the Transformer's ``4 * dim**2``. ``proj_factor`` is the knob for matching parameter
+    counts (``backbones.match_parameters``).
+    """
+
+    type: Literal["xlstm"] = "xlstm"
+    n_heads: int = Field(4, gt=0, description="mLSTM heads over the inner width")
+    proj_factor: float = Field(2.0, gt=0, description="inner width = proj_factor * dim")
+    d_conv: int = Field(4, ge=1, description="causal depthwise conv width before q and k")
+    qkv_blocksize: int = Field(4, gt=0, description="block size of the block-diagonal q/k/v")
+    dropout: float = Field(0.0, ge=0.0, lt=1.0)
+
+
+BackboneConfig = Annotated[
+    TransformerConfig | MambaConfig | XLSTMConfig, Field(discriminator="type")
+]
 
 # --------------------------------------------------------------------------- architectures
 
@@ -96,7 +130,22 @@ class DecoderOnlyConfig(Strict):
     dropout: float = Field(0.0, ge=0.0, lt=1.0)
 
 
-ArchitectureConfig = Annotated[DecoderOnlyConfig, Field(discriminator="type")]
+class EncoderDecoderConfig(Strict):
+    """Encoder over ``[obs tokens..., learned context token]``, run once per request; decoder
+    over the noisy action tokens, AdaLN-conditioned on (context token + noise level), with
+    optional cross-attention to every encoder token (Transformer backbone only)."""
+
+    type: Literal["encoder_decoder"] = "encoder_decoder"
+    n_encoder_layers: int = Field(2, ge=1)
+    n_decoder_layers: int = Field(4, ge=1)
+    mlp_ratio: float = Field(4.0, gt=0)
+    dropout: float = Field(0.0, ge=0.0, lt=1.0)
+    cross_attention: bool = False
+
+
+ArchitectureConfig = Annotated[
+    DecoderOnlyConfig | EncoderDecoderConfig, Field(discriminator="type")
+]
 
 # --------------------------------------------------------------------------- heads
 

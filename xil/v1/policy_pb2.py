@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13xil/v1/policy.proto\x12\x06xil.v1\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"8\n\nTensorSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05\x64type\x18\x02 \x01(\t\x12\r\n\x05shape\x18\x03 \x03(\x03\"m\n\x0eRequestOptions\x12\x1c\n\x0f\x64\x65noising_steps\x18\x01 \x01(\x05H\x00\x88\x01\x01\x12\x11\n\x04seed\x18\x02 \x01(\x04H\x01\x88\x01\x01\x12\r\n\x05model\x18\x03 \x01(\tB\x12\n\x10_denoising_stepsB\x07\n\x05_seed\"%\n\x14GetPolicyInfoRequest\x12\r\n\x05model\x18\x01 \x01(\t\"\x93\x04\n\nPolicyInfo\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12(\n\x0cobservations\x18\x03 \x03(\x0b\x32\x12.xil.v1.TensorSpec\x12\x12\n\naction_dim\x18\x04 \x01(\x05\x12\x14\n\x0c\x63hunk_length\x18\x05 \x01(\x05\x12\x13\n\x0bobs_history\x18\x06 \x01(\x05\x12\x17\n\x0f\x63ontrol_rate_hz\x18\x07 \x01(\x01\x12\x1b\n\x13min_denoising_steps\x18\x08 \x01(\x05\x12\x1b\n\x13max_denoising_steps\x18\t \x01(\x05\x12\x1f\n\x17\x64\x65\x66\x61ult_denoising_steps\x18\n \x01(\x05\x12\x36\n\ncomponents\x18\x0b \x03(\x0b\x32\".xil.v1.PolicyInfo.ComponentsEntry\x12\x0f\n\x07runtime\x18\x0c \x01(\t\x12\x12\n\naction_low\x18\r \x01(\x02\x12\x13\n\x0b\x61\x63tion_high\x18\x0e \x01(\x02\x12\x32\n\x08metadata\x18\x0f \x03(\x0b\x32 .xil.v1.PolicyInfo.MetadataEntry\x1a\x31\n\x0f\x43omponentsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\xd3\x01\n\x0ePredictRequest\x12>\n\x0cobservations\x18\x01 \x03(\x0b\x32(.xil.v1.PredictRequest.ObservationsEntry\x12\x13\n\x0binstruction\x18\x02 \x01(\t\x12\'\n\x07options\x18\x03 \x01(\x0b\x32\x16.xil.v1.RequestOptions\x1a\x43\n\x11ObservationsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1d\n\x05value\x18\x02 \x01(\x0b\x32\x0e.xil.v1.Tensor:\x02\x38\x01\"]\n\x0b\x41\x63tionChunk\x12\x1f\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x0e.xil.v1.Tensor\x12\x17\n\x0f\x64\x65noising_steps\x18\x02 \x01(\x05\x12\x14\n\x0cinference_ms\x18\x03 \x01(\x01\"5\n\x0fPredictResponse\x12\"\n\x05\x63hunk\x18\x01 \x01(\x0b\x32\x13.xil.v1.ActionChunk\"W\n\rStreamRequest\x12\x1e\n\x05reset\x18\x01 \x01(\x0b\x32\r.xil.v1.ResetH\x00\x12\x1e\n\x05\x66rame\x18\x02 \x01(\x0b\x32\r.xil.v1.FrameH\x00\x42\x06\n\x04kind\"E\n\x05Reset\x12\x13\n\x0binstruction\x18\x01 \x01(\t\x12\'\n\x07options\x18\x02 \x01(\x0b\x32\x16.xil.v1.RequestOptions\"\xbd\x01\n\x05\x46rame\x12\x35\n\x0cobservations\x18\x01 \x03(\x0b\x32\x1f.xil.v1.Frame.ObservationsEntry\x12\x0f\n\x07predict\x18\x02 \x01(\x08\x12\'\n\x07options\x18\x03 \x01(\x0b\x32\x16.xil.v1.RequestOptions\x1a\x43\n\x11ObservationsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1d\n\x05value\x18\x02 \x01(\x0b\x32\x0e.xil.v1.Tensor:\x02\x38\x01\"&\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0f\n\x07message\x18\x02 \x01(\t\"\x84\x01\n\x0eStreamResponse\x12\x13\n\x0b\x66rame_index\x18\x01 \x01(\x03\x12$\n\x05\x63hunk\x18\x02 \x01(\x0b\x32\x13.xil.v1.ActionChunkH\x00\x12\r\n\x03\x61\x63k\x18\x03 \x01(\x08H\x00\x12\x1e\n\x05\x65rror\x18\x04 \x01(\x0b\x32\r.xil.v1.ErrorH\x00\x42\x08\n\x06result2\xd2\x01\n\rPolicyService\x12\x41\n\rGetPolicyInfo\x12\x1c.xil.v1.GetPolicyInfoRequest\x1a\x12.xil.v1.PolicyInfo\x12:\n\x07Predict\x12\x16.xil.v1.PredictRequest\x1a\x17.xil.v1.PredictResponse\x12\x42\n\rStreamActions\x12\x15.xil.v1.StreamRequest\x1a\x16.xil.v1.StreamResponse(\x01\x30\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13xil/v1/policy.proto\x12\x06xil.v1\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"8\n\nTensorSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05\x64type\x18\x02 \x01(\t\x12\r\n\x05shape\x18\x03 \x03(\x03\"m\n\x0eRequestOptions\x12\x1c\n\x0f\x64\x65noising_steps\x18\x01 \x01(\x05H\x00\x88\x01\x01\x12\x11\n\x04seed\x18\x02 \x01(\x04H\x01\x88\x01\x01\x12\r\n\x05model\x18\x03 \x01(\tB\x12\n\x10_denoising_stepsB\x07\n\x05_seed\"%\n\x14GetPolicyInfoRequest\x12\r\n\x05model\x18\x01 \x01(\t\"\x93\x04\n\nPolicyInfo\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12(\n\x0cobservations\x18\x03 \x03(\x0b\x32\x12.xil.v1.TensorSpec\x12\x12\n\naction_dim\x18\x04 \x01(\x05\x12\x14\n\x0c\x63hunk_length\x18\x05 \x01(\x05\x12\x13\n\x0bobs_history\x18\x06 \x01(\x05\x12\x17\n\x0f\x63ontrol_rate_hz\x18\x07 \x01(\x01\x12\x1b\n\x13min_denoising_steps\x18\x08 \x01(\x05\x12\x1b\n\x13max_denoising_steps\x18\t \x01(\x05\x12\x1f\n\x17\x64\x65\x66\x61ult_denoising_steps\x18\n \x01(\x05\x12\x36\n\ncomponents\x18\x0b \x03(\x0b\x32\".xil.v1.PolicyInfo.ComponentsEntry\x12\x0f\n\x07runtime\x18\x0c \x01(\t\x12\x12\n\naction_low\x18\r \x01(\x02\x12\x13\n\x0b\x61\x63tion_high\x18\x0e \x01(\x02\x12\x32\n\x08metadata\x18\x0f \x03(\x0b\x32 .xil.v1.PolicyInfo.MetadataEntry\x1a\x31\n\x0f\x43omponentsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\x15\n\x13ListPoliciesRequest\"S\n\x14ListPoliciesResponse\x12$\n\x08policies\x18\x01 \x03(\x0b\x32\x12.xil.v1.PolicyInfo\x12\x15\n\rdefault_model\x18\x02 \x01(\t\"\xd3\x01\n\x0ePredictRequest\x12>\n\x0cobservations\x18\x01 \x03(\x0b\x32(.xil.v1.PredictRequest.ObservationsEntry\x12\x13\n\x0binstruction\x18\x02 \x01(\t\x12\'\n\x07options\x18\x03 \x01(\x0b\x32\x16.xil.v1.RequestOptions\x1a\x43\n\x11ObservationsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1d\n\x05value\x18\x02 \x01(\x0b\x32\x0e.xil.v1.Tensor:\x02\x38\x01\"]\n\x0b\x41\x63tionChunk\x12\x1f\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x0e.xil.v1.Tensor\x12\x17\n\x0f\x64\x65noising_steps\x18\x02 \x01(\x05\x12\x14\n\x0cinference_ms\x18\x03 \x01(\x01\"5\n\x0fPredictResponse\x12\"\n\x05\x63hunk\x18\x01 \x01(\x0b\x32\x13.xil.v1.ActionChunk\"W\n\rStreamRequest\x12\x1e\n\x05reset\x18\x01 \x01(\x0b\x32\r.xil.v1.ResetH\x00\x12\x1e\n\x05\x66rame\x18\x02 \x01(\x0b\x32\r.xil.v1.FrameH\x00\x42\x06\n\x04kind\"E\n\x05Reset\x12\x13\n\x0binstruction\x18\x01 \x01(\t\x12\'\n\x07options\x18\x02 \x01(\x0b\x32\x16.xil.v1.RequestOptions\"\xbd\x01\n\x05\x46rame\x12\x35\n\x0cobservations\x18\x01 \x03(\x0b\x32\x1f.xil.v1.Frame.ObservationsEntry\x12\x0f\n\x07predict\x18\x02 \x01(\x08\x12\'\n\x07options\x18\x03 \x01(\x0b\x32\x16.xil.v1.RequestOptions\x1a\x43\n\x11ObservationsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1d\n\x05value\x18\x02 \x01(\x0b\x32\x0e.xil.v1.Tensor:\x02\x38\x01\"&\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0f\n\x07message\x18\x02 \x01(\t\"\x84\x01\n\x0eStreamResponse\x12\x13\n\x0b\x66rame_index\x18\x01 \x01(\x03\x12$\n\x05\x63hunk\x18\x02 \x01(\x0b\x32\x13.xil.v1.ActionChunkH\x00\x12\r\n\x03\x61\x63k\x18\x03 \x01(\x08H\x00\x12\x1e\n\x05\x65rror\x18\x04 \x01(\x0b\x32\r.xil.v1.ErrorH\x00\x42\x08\n\x06result2\x9d\x02\n\rPolicyService\x12\x41\n\rGetPolicyInfo\x12\x1c.xil.v1.GetPolicyInfoRequest\x1a\x12.xil.v1.PolicyInfo\x12I\n\x0cListPolicies\x12\x1b.xil.v1.ListPoliciesRequest\x1a\x1c.xil.v1.ListPoliciesResponse\x12:\n\x07Predict\x12\x16.xil.v1.PredictRequest\x1a\x17.xil.v1.PredictResponse\x12\x42\n\rStreamActions\x12\x15.xil.v1.StreamRequest\x1a\x16.xil.v1.StreamResponse(\x01\x30\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -53,26 +53,30 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_POLICYINFO_COMPONENTSENTRY']._serialized_end=776
   _globals['_POLICYINFO_METADATAENTRY']._serialized_start=778
   _globals['_POLICYINFO_METADATAENTRY']._serialized_end=825
-  _globals['_PREDICTREQUEST']._serialized_start=828
-  _globals['_PREDICTREQUEST']._serialized_end=1039
-  _globals['_PREDICTREQUEST_OBSERVATIONSENTRY']._serialized_start=972
-  _globals['_PREDICTREQUEST_OBSERVATIONSENTRY']._serialized_end=1039
-  _globals['_ACTIONCHUNK']._serialized_start=1041
-  _globals['_ACTIONCHUNK']._serialized_end=1134
-  _globals['_PREDICTRESPONSE']._serialized_start=1136
-  _globals['_PREDICTRESPONSE']._serialized_end=1189
-  _globals['_STREAMREQUEST']._serialized_start=1191
-  _globals['_STREAMREQUEST']._serialized_end=1278
-  _globals['_RESET']._serialized_start=1280
-  _globals['_RESET']._serialized_end=1349
-  _globals['_FRAME']._serialized_start=1352
-  _globals['_FRAME']._serialized_end=1541
-  _globals['_FRAME_OBSERVATIONSENTRY']._serialized_start=972
-  _globals['_FRAME_OBSERVATIONSENTRY']._serialized_end=1039
-  _globals['_ERROR']._serialized_start=1543
-  _globals['_ERROR']._serialized_end=1581
-  _globals['_STREAMRESPONSE']._serialized_start=1584
-  _globals['_STREAMRESPONSE']._serialized_end=1716
-  _globals['_POLICYSERVICE']._serialized_start=1719
-  _globals['_POLICYSERVICE']._serialized_end=1929
+  _globals['_LISTPOLICIESREQUEST']._serialized_start=827
+  _globals['_LISTPOLICIESREQUEST']._serialized_end=848
+  _globals['_LISTPOLICIESRESPONSE']._serialized_start=850
+  _globals['_LISTPOLICIESRESPONSE']._serialized_end=933
+  _globals['_PREDICTREQUEST']._serialized_start=936
+  _globals['_PREDICTREQUEST']._serialized_end=1147
+  _globals['_PREDICTREQUEST_OBSERVATIONSENTRY']._serialized_start=1080
+  _globals['_PREDICTREQUEST_OBSERVATIONSENTRY']._serialized_end=1147
+  _globals['_ACTIONCHUNK']._serialized_start=1149
+  _globals['_ACTIONCHUNK']._serialized_end=1242
+  _globals['_PREDICTRESPONSE']._serialized_start=1244
+  _globals['_PREDICTRESPONSE']._serialized_end=1297
+  _globals['_STREAMREQUEST']._serialized_start=1299
+  _globals['_STREAMREQUEST']._serialized_end=1386
+  _globals['_RESET']._serialized_start=1388
+  _globals['_RESET']._serialized_end=1457
+  _globals['_FRAME']._serialized_start=1460
+  _globals['_FRAME']._serialized_end=1649
+  _globals['_FRAME_OBSERVATIONSENTRY']._serialized_start=1080
+  _globals['_FRAME_OBSERVATIONSENTRY']._serialized_end=1147
+  _globals['_ERROR']._serialized_start=1651
+  _globals['_ERROR']._serialized_end=1689
+  _globals['_STREAMRESPONSE']._serialized_start=1692
+  _globals['_STREAMRESPONSE']._serialized_end=1824
+  _globals['_POLICYSERVICE']._serialized_start=1827
+  _globals['_POLICYSERVICE']._serialized_end=2112
 # @@protoc_insertion_point(module_scope)

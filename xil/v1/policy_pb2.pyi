@@ -90,6 +90,18 @@ class PolicyInfo(_message.Message):
     metadata: _containers.ScalarMap[str, str]
     def __init__(self, model: _Optional[str] = ..., version: _Optional[str] = ..., observations: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., action_dim: _Optional[int] = ..., chunk_length: _Optional[int] = ..., obs_history: _Optional[int] = ..., control_rate_hz: _Optional[float] = ..., min_denoising_steps: _Optional[int] = ..., max_denoising_steps: _Optional[int] = ..., default_denoising_steps: _Optional[int] = ..., components: _Optional[_Mapping[str, str]] = ..., runtime: _Optional[str] = ..., action_low: _Optional[float] = ..., action_high: _Optional[float] = ..., metadata: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
+class ListPoliciesRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class ListPoliciesResponse(_message.Message):
+    __slots__ = ("policies", "default_model")
+    POLICIES_FIELD_NUMBER: _ClassVar[int]
+    DEFAULT_MODEL_FIELD_NUMBER: _ClassVar[int]
+    policies: _containers.RepeatedCompositeFieldContainer[PolicyInfo]
+    default_model: str
+    def __init__(self, policies: _Optional[_Iterable[_Union[PolicyInfo, _Mapping]]] = ..., default_model: _Optional[str] = ...) -> None: ...
+
 class PredictRequest(_message.Message):
     __slots__ = ("observations", "instruction", "options")
     class ObservationsEntry(_message.Message):

@@ -39,6 +39,11 @@ class PolicyServiceStub:
                 request_serializer=xil_dot_v1_dot_policy__pb2.GetPolicyInfoRequest.SerializeToString,
                 response_deserializer=xil_dot_v1_dot_policy__pb2.PolicyInfo.FromString,
                 _registered_method=True)
+        self.ListPolicies = channel.unary_unary(
+                '/xil.v1.PolicyService/ListPolicies',
+                request_serializer=xil_dot_v1_dot_policy__pb2.ListPoliciesRequest.SerializeToString,
+                response_deserializer=xil_dot_v1_dot_policy__pb2.ListPoliciesResponse.FromString,
+                _registered_method=True)
         self.Predict = channel.unary_unary(
                 '/xil.v1.PolicyService/Predict',
                 request_serializer=xil_dot_v1_dot_policy__pb2.PredictRequest.SerializeToString,
@@ -55,6 +60,12 @@ class PolicyServiceServicer:
     """Missing associated documentation comment in .proto file."""
 
     def GetPolicyInfo(self, request, context):
+        """Missing associated documentation comment in .proto file."""
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def ListPolicies(self, request, context):
         """Missing associated documentation comment in .proto file."""
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -79,6 +90,11 @@ def add_PolicyServiceServicer_to_server(servicer, server):
                     servicer.GetPolicyInfo,
                     request_deserializer=xil_dot_v1_dot_policy__pb2.GetPolicyInfoRequest.FromString,
                     response_serializer=xil_dot_v1_dot_policy__pb2.PolicyInfo.SerializeToString,
+            ),
+            'ListPolicies': grpc.unary_unary_rpc_method_handler(
+                    servicer.ListPolicies,
+                    request_deserializer=xil_dot_v1_dot_policy__pb2.ListPoliciesRequest.FromString,
+                    response_serializer=xil_dot_v1_dot_policy__pb2.ListPoliciesResponse.SerializeToString,
             ),
             'Predict': grpc.unary_unary_rpc_method_handler(
                     servicer.Predict,
@@ -118,6 +134,33 @@ class PolicyService:
             '/xil.v1.PolicyService/GetPolicyInfo',
             xil_dot_v1_dot_policy__pb2.GetPolicyInfoRequest.SerializeToString,
             xil_dot_v1_dot_policy__pb2.PolicyInfo.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ListPolicies(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/xil.v1.PolicyService/ListPolicies',
+            xil_dot_v1_dot_policy__pb2.ListPoliciesRequest.SerializeToString,
+            xil_dot_v1_dot_policy__pb2.ListPoliciesResponse.FromString,
             options,
             channel_credentials,
             insecure,

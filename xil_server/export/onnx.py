@@ -25,12 +25,10 @@ from xil_server.checkpoint import (
     CONFIG_FILE,
     NORMALIZER_FILE,
     Checkpoint,
-    CheckpointMeta,
     load_checkpoint,
 )
-from xil_server.normalization import Normalizer
 from xil_server.policy import Policy
-from xil_server.runtime.engine import PolicyEngine
+from xil_server.runtime.engine import PolicyEngine, example_observations
 from xil_server.runtime.onnx_runtime import DENOISE_FILE, ENCODE_FILE, OnnxRuntime
 from xil_server.runtime.torch_runtime import TorchRuntime
 
@@ -63,22 +61,6 @@ class _Denoise(nn.Module):
 
     def forward(self, context: torch.Tensor, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
         return self.policy.denoise(context, x, level)
-
-
-def example_observations(
-    meta: CheckpointMeta, normalizer: Normalizer, batch: int, seed: int = 0
-) -> dict[str, np.ndarray]:
-    """Raw observations spread like the training data: (B, T, *frame) per key."""
-    rng = np.random.default_rng(seed)
-    out = {}
-    for o in meta.spec.observations:
-        shape = (batch, meta.policy.obs_history, *o.shape)
-        if np.issubdtype(np.dtype(o.dtype), np.floating):
-            affine = normalizer.observations[o.name]
-            out[o.name] = (rng.standard_normal(shape) * affine.scale + affine.shift).astype(o.dtype)
-        else:
-            out[o.name] = rng.integers(0, 256, shape).astype(o.dtype)
-    return out
 
 
 def _export_graphs(policy: Policy, ckpt: Checkpoint, out: Path, opset: int) -> None:

@@ -86,6 +86,22 @@ class PolicyEngine:
         return Prediction(actions, n_steps, (time.perf_counter() - start) * 1e3)
 
 
+def example_observations(
+    meta: CheckpointMeta, normalizer: Normalizer, batch: int, seed: int = 0
+) -> dict[str, np.ndarray]:
+    """Raw observations spread like the training data: (B, T, *frame) per key."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for o in meta.spec.observations:
+        shape = (batch, meta.policy.obs_history, *o.shape)
+        if np.issubdtype(np.dtype(o.dtype), np.floating):
+            affine = normalizer.observations[o.name]
+            out[o.name] = (rng.standard_normal(shape) * affine.scale + affine.shift).astype(o.dtype)
+        else:
+            out[o.name] = rng.integers(0, 256, shape).astype(o.dtype)
+    return out
+
+
 def load_engine(path: Path, device: str = "cpu", threads: int | None = None) -> PolicyEngine:
     """Load a model directory, either format: an ONNX export (``encode.onnx``, served by
     onnxruntime without torch) or a torch checkpoint (``model.safetensors``).

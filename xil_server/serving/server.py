@@ -1,4 +1,4 @@
-"""Run the action service until SIGTERM/SIGINT, then drain gracefully."""
+"""Load the configured models, serve them until SIGTERM/SIGINT, then drain gracefully."""
 
 from __future__ import annotations
 
@@ -8,14 +8,14 @@ import signal
 import threading
 from pathlib import Path
 
-from grpc_health.v1 import health_pb2
-
-from xil_server.runtime.engine import load_engine
-from xil_server.serving.service import ServerLimits, build_server
+from xil_server.checkpoint import CONFIG_FILE, CheckpointError
+from xil_server.runtime.engine import PolicyEngine, load_engine
+from xil_server.serving.config import ServerConfig
+from xil_server.serving.service import PolicyServer
 
 log = logging.getLogger("xil.serve")
 
-# The model shipped in the repository (``models/``), served when no --model is given.
+# The model shipped in the repository (``models/``), served when no model is configured.
 SHIPPED_MODEL = Path(__file__).resolve().parents[2] / "models" / "lift-state-beso"
 
 
@@ -23,40 +23,33 @@ def default_model_dir() -> Path:
     return Path(os.environ.get("XIL_MODEL", SHIPPED_MODEL))
 
 
-def serve(
-    model: Path | None,
-    host: str = "127.0.0.1",
-    port: int = 50051,
-    name: str | None = None,
-    device: str = "cpu",
-    grace_s: float = 5.0,
-    limits: ServerLimits | None = None,
-    ready_file: Path | None = None,
-    threads: int | None = 1,
-) -> None:
-    """``threads``: the runtime's intra-op threads. 1 by default: at batch 1 a second thread gains
-    little, and when a simulator or another process shares the cores, spinning threads are
-    several times slower (see benchmarks/serve_overhead.py). None keeps torch's default."""
-    path = Path(model) if model is not None else default_model_dir()
-    engine = load_engine(path, device=device, threads=threads)
-    model_name = name or engine.meta.name
-    server, bound, health_servicer = build_server(
-        {model_name: engine}, f"{host}:{port}", limits=limits
-    )
-    server.start()
-    log.info(
-        "serving %s (%s runtime, %s) on %s:%d",
-        model_name,
-        engine.runtime.name,
-        "+".join(engine.config.components().values()),
-        host,
-        bound,
-    )
-    print(
-        f"xil serve: {model_name} ({engine.runtime.name}) listening on {host}:{bound}", flush=True
-    )
+def load_models(config: ServerConfig) -> dict[str, PolicyEngine]:
+    """Every configured model, or a refusal naming the model that cannot be loaded."""
+    if config.models is not None:
+        dirs = sorted(p for p in Path(config.models).iterdir() if (p / CONFIG_FILE).is_file())
+        if not dirs:
+            raise CheckpointError(f"{config.models}: no model directories (with {CONFIG_FILE})")
+        return {d.name: load_engine(d, config.device, config.threads) for d in dirs}
+    path = Path(config.model) if config.model is not None else default_model_dir()
+    engine = load_engine(path, config.device, config.threads)
+    return {config.model_name or engine.meta.name: engine}
+
+
+def serve(config: ServerConfig, ready_file: Path | None = None) -> None:
+    """``config.threads``: the runtime's intra-op threads, 1 by default: at batch 1 a second
+    thread gains little, and when a simulator or another process shares the cores, spinning
+    threads are many times slower (README)."""
+    server = PolicyServer(load_models(config), config).start()
+    for name, handle in server.models.items():
+        components = "+".join(handle.engine.config.components().values())
+        log.info("model %s: %s runtime, %s", name, handle.engine.runtime.name, components)
+    names = ", ".join(f"{n} ({h.engine.runtime.name})" for n, h in server.models.items())
+    scheme = "tls" if config.tls else "insecure"
+    print(f"xil serve: {names} listening on {config.host}:{server.port} ({scheme})", flush=True)
+    if server.metrics_port is not None:
+        print(f"xil serve: metrics on http://{config.metrics_host}:{server.metrics_port}/metrics")
     if ready_file is not None:
-        Path(ready_file).write_text(f"{bound}\n")
+        Path(ready_file).write_text(f"{server.port}\n")
 
     stop = threading.Event()
 
@@ -67,7 +60,6 @@ def serve(
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     stop.wait()
-    health_servicer.enter_graceful_shutdown()
-    health_servicer.set("", health_pb2.HealthCheckResponse.NOT_SERVING)
-    server.stop(grace_s).wait()
+    print(f"xil serve: draining (up to {config.drain_s:g} s for in-flight requests)", flush=True)
+    server.drain()
     print("xil serve: stopped", flush=True)

@@ -1,13 +1,15 @@
-"""The ``xil.v1.PolicyService`` servicer and the gRPC server around it."""
+"""The ``xil.v1.PolicyService`` servicer and :class:`PolicyServer`, the gRPC server around it
+(health, reflection, auth, TLS, limits, metrics, batching, sessions, drain)."""
 
 from __future__ import annotations
 
 import json
 import logging
 import threading
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from concurrent import futures
-from dataclasses import dataclass
+from typing import TypeVar
 
 import grpc
 import numpy as np
@@ -17,29 +19,32 @@ from grpc_reflection.v1alpha import reflection
 from xil import tensors
 from xil.v1 import policy_pb2 as pb
 from xil.v1 import policy_pb2_grpc as pb_grpc
-from xil_server.runtime.engine import PolicyEngine
+from xil_server.runtime.engine import PolicyEngine, example_observations
 from xil_server.samplers import StepRangeError
-from xil_server.serving.sessions import Session
+from xil_server.serving.auth import TokenAuthInterceptor
+from xil_server.serving.batcher import Batcher, Job
+from xil_server.serving.config import ServerConfig
+from xil_server.serving.metrics import Metrics
+from xil_server.serving.sessions import Session, SessionRegistry
 from xil_server.serving.validation import RequestError, decode_frame, decode_window
 
 log = logging.getLogger("xil.serve")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
+T = TypeVar("T")
 
 
-@dataclass
-class ServerLimits:
-    max_message_bytes: int = 64 << 20
-    max_tensor_elements: int = 1 << 24
-    max_workers: int = 64
+def model_health_name(model: str) -> str:
+    """Per-model name in the standard health service, e.g. ``xil.v1.PolicyService/lift``."""
+    return f"{SERVICE_NAME}/{model}"
 
 
 class ModelHandle:
-    """One loaded model; the lock keeps concurrent requests from oversubscribing the CPU."""
+    """One loaded model: its engine, its batching worker and its cached PolicyInfo."""
 
-    def __init__(self, name: str, engine: PolicyEngine) -> None:
+    def __init__(self, name: str, engine: PolicyEngine, batcher: Batcher) -> None:
         self.name = name
         self.engine = engine
-        self.lock = threading.Lock()
+        self.batcher = batcher
         self.info = self._info()
 
     def _info(self) -> pb.PolicyInfo:
@@ -77,23 +82,45 @@ class ModelHandle:
             raise RequestError(grpc.StatusCode.OUT_OF_RANGE, str(err)) from None
 
     def predict(
-        self, window: dict[str, np.ndarray], steps: int | None, rng: np.random.Generator
+        self,
+        window: dict[str, np.ndarray],
+        steps: int | None,
+        rng: np.random.Generator,
+        context: grpc.ServicerContext | None,
     ) -> pb.ActionChunk:
-        n_steps = self.check_steps(steps)
-        with self.lock:
-            pred = self.engine.predict(window, n_steps, [rng])
+        remaining = context.time_remaining() if context is not None else None
+        deadline = time.monotonic() + remaining if remaining is not None else None
+        job = Job(window, self.check_steps(steps), rng, deadline)
+        result = self.batcher.submit(job).result()
         return pb.ActionChunk(
-            actions=tensors.encode(pred.actions[0]),
-            denoising_steps=pred.steps,
-            inference_ms=pred.inference_ms,
+            actions=tensors.encode(result.actions),
+            denoising_steps=job.steps,
+            inference_ms=result.inference_ms,
         )
+
+    def warm_up(self) -> None:
+        """One request at the default step count, so the first client pays no start-up cost."""
+        obs = example_observations(self.engine.meta, self.engine.normalizer, 1)
+        self.predict(obs, None, np.random.default_rng(0), None)
 
 
 class PolicyServicer(pb_grpc.PolicyServiceServicer):
-    def __init__(self, models: dict[str, ModelHandle], default: str, limits: ServerLimits) -> None:
+    def __init__(
+        self,
+        models: dict[str, ModelHandle],
+        default: str,
+        config: ServerConfig,
+        metrics: Metrics,
+        sessions: SessionRegistry,
+    ) -> None:
         self.models = models
         self.default = default
-        self.limits = limits
+        self.config = config
+        self.metrics = metrics
+        self.sessions = sessions
+        self.draining = threading.Event()
+
+    # ------------------------------------------------------------------ helpers
 
     def model(self, name: str) -> ModelHandle:
         handle = self.models.get(name or self.default)
@@ -104,65 +131,106 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
             )
         return handle
 
+    def _refuse_if_draining(self) -> None:
+        if self.draining.is_set():
+            raise RequestError(
+                grpc.StatusCode.UNAVAILABLE, "the server is draining: retry elsewhere"
+            )
+
+    def _unary(self, method: str, context: grpc.ServicerContext, body: Callable[[], T]) -> T:
+        """Run ``body``; a RequestError becomes the RPC's status. Counts every outcome."""
+        try:
+            result = body()
+        except RequestError as err:
+            self.metrics.responses.labels(method, err.code.name).inc()
+            context.abort(err.code, err.message)
+        self.metrics.responses.labels(method, "OK").inc()
+        return result
+
+    def _codec(self, model: str, start: float) -> None:
+        self.metrics.latency.labels(model, "codec").observe(time.perf_counter() - start)
+
+    # ------------------------------------------------------------------ RPCs
+
     def GetPolicyInfo(
         self, request: pb.GetPolicyInfoRequest, context: grpc.ServicerContext
     ) -> pb.PolicyInfo:
-        try:
-            return self.model(request.model).info
-        except RequestError as err:
-            context.abort(err.code, err.message)
-            raise  # unreachable: abort raises
+        return self._unary("GetPolicyInfo", context, lambda: self.model(request.model).info)
+
+    def ListPolicies(
+        self, request: pb.ListPoliciesRequest, context: grpc.ServicerContext
+    ) -> pb.ListPoliciesResponse:
+        infos = [self.models[name].info for name in sorted(self.models)]
+        return self._unary(
+            "ListPolicies",
+            context,
+            lambda: pb.ListPoliciesResponse(policies=infos, default_model=self.default),
+        )
 
     def Predict(
         self, request: pb.PredictRequest, context: grpc.ServicerContext
     ) -> pb.PredictResponse:
-        try:
+        def body() -> pb.PredictResponse:
+            self._refuse_if_draining()
+            start = time.perf_counter()
             handle = self.model(request.options.model)
             window = decode_window(
                 request.observations,
                 handle.engine.spec,
                 handle.engine.config.obs_history,
-                self.limits.max_tensor_elements,
+                self.config.max_tensor_elements,
             )
             opts = request.options
             steps = opts.denoising_steps if opts.HasField("denoising_steps") else None
             rng = np.random.default_rng(opts.seed if opts.HasField("seed") else None)
-            return pb.PredictResponse(chunk=handle.predict(window, steps, rng))
-        except RequestError as err:
-            context.abort(err.code, err.message)
-            raise
+            self._codec(handle.name, start)
+            return pb.PredictResponse(chunk=handle.predict(window, steps, rng, context))
+
+        return self._unary("Predict", context, body)
 
     def StreamActions(
         self, request_iterator: Iterator[pb.StreamRequest], context: grpc.ServicerContext
     ) -> Iterator[pb.StreamResponse]:
+        try:
+            self._refuse_if_draining()
+            sid = self.sessions.open(context)
+        except RequestError as err:
+            self.metrics.responses.labels("StreamActions", err.code.name).inc()
+            context.abort(err.code, err.message)
         handle: ModelHandle | None = None
         session: Session | None = None
         for request in request_iterator:
+            self.sessions.touch(sid)
             try:
                 if request.HasField("reset"):
                     handle = self.model(request.reset.options.model)
                     session = Session(handle.engine.config.obs_history)
                     session.reset(request.reset.instruction, request.reset.options)
-                    yield pb.StreamResponse(frame_index=-1, ack=True)
+                    response = pb.StreamResponse(frame_index=-1, ack=True)
                 elif request.HasField("frame"):
                     if handle is None or session is None:
                         raise RequestError(
                             grpc.StatusCode.FAILED_PRECONDITION,
                             "send a reset before the first frame of a session",
                         )
-                    yield self._frame(handle, session, request.frame)
+                    response = self._frame(handle, session, request.frame, context)
                 else:
                     raise RequestError(
                         grpc.StatusCode.INVALID_ARGUMENT, "empty stream request: set reset or frame"
                     )
+                self.metrics.responses.labels("StreamActions", "OK").inc()
             except RequestError as err:
+                self.metrics.responses.labels("StreamActions", err.code.name).inc()
                 index = session.frame_index + 1 if session else 0
-                yield pb.StreamResponse(
-                    frame_index=index, error=pb.Error(code=err.code.value[0], message=err.message)
-                )
+                error = pb.Error(code=err.code.value[0], message=err.message)
+                response = pb.StreamResponse(frame_index=index, error=error)
+            yield response
 
-    def _frame(self, handle: ModelHandle, session: Session, frame: pb.Frame) -> pb.StreamResponse:
-        obs = decode_frame(frame.observations, handle.engine.spec, self.limits.max_tensor_elements)
+    def _frame(
+        self, handle: ModelHandle, session: Session, frame: pb.Frame, context: grpc.ServicerContext
+    ) -> pb.StreamResponse:
+        start = time.perf_counter()
+        obs = decode_frame(frame.observations, handle.engine.spec, self.config.max_tensor_elements)
         steps, rng = session.merged_options(frame.options)
         if frame.predict:
             # Validate before the frame joins the history: a refused frame changes nothing.
@@ -170,36 +238,118 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         session.append(obs)
         if not frame.predict:
             return pb.StreamResponse(frame_index=session.frame_index, ack=True)
-        chunk = handle.predict(session.window(), steps, rng)
+        window = session.window()
+        self._codec(handle.name, start)
+        chunk = handle.predict(window, steps, rng, context)
         return pb.StreamResponse(frame_index=session.frame_index, chunk=chunk)
 
 
-def build_server(
-    models: dict[str, PolicyEngine],
-    address: str,
-    default: str | None = None,
-    limits: ServerLimits | None = None,
-) -> tuple[grpc.Server, int, health.HealthServicer]:
-    """Create (not start) the server; returns it, the bound port and the health servicer."""
-    limits = limits or ServerLimits()
-    handles = {name: ModelHandle(name, engine) for name, engine in models.items()}
-    servicer = PolicyServicer(handles, default or next(iter(handles)), limits)
-    options = [
-        ("grpc.max_receive_message_length", limits.max_message_bytes),
-        ("grpc.max_send_message_length", limits.max_message_bytes),
-    ]
-    server = grpc.server(
-        futures.ThreadPoolExecutor(max_workers=limits.max_workers), options=options
-    )
-    pb_grpc.add_PolicyServiceServicer_to_server(servicer, server)
-    health_servicer = health.HealthServicer()
-    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    for service in ("", SERVICE_NAME):
-        health_servicer.set(service, health_pb2.HealthCheckResponse.SERVING)
-    reflection.enable_server_reflection(
-        (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server
-    )
-    port = server.add_insecure_port(address)
-    if port == 0:
-        raise OSError(f"could not bind {address}")
-    return server, port, health_servicer
+class PolicyServer:
+    """Build, start and drain the service for already-loaded engines."""
+
+    def __init__(
+        self, engines: dict[str, PolicyEngine], config: ServerConfig | None = None
+    ) -> None:
+        if not engines:
+            raise ValueError("no models to serve")
+        self.config = config = config or ServerConfig()
+        self.metrics = Metrics()
+        self.sessions = SessionRegistry(
+            config.sessions.max_sessions,
+            config.sessions.idle_timeout_s,
+            self.metrics.active_sessions.set,
+        )
+        self.models = {
+            name: ModelHandle(
+                name,
+                engine,
+                Batcher(
+                    name,
+                    engine,
+                    self.metrics,
+                    config.batching.max_batch_size,
+                    config.batching.max_wait_ms,
+                ),
+            )
+            for name, engine in engines.items()
+        }
+        default = config.default_model or next(iter(sorted(self.models)))
+        if default not in self.models:
+            raise ValueError(f"default_model {default!r} is not among {sorted(self.models)}")
+        self.servicer = PolicyServicer(self.models, default, config, self.metrics, self.sessions)
+        self.server = grpc.server(
+            futures.ThreadPoolExecutor(max_workers=config.max_workers, thread_name_prefix="rpc"),
+            interceptors=self._interceptors(),
+            options=[
+                ("grpc.max_receive_message_length", config.max_message_bytes),
+                ("grpc.max_send_message_length", config.max_message_bytes),
+            ],
+            maximum_concurrent_rpcs=config.max_concurrent_rpcs,
+        )
+        pb_grpc.add_PolicyServiceServicer_to_server(self.servicer, self.server)
+        self.health = health.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
+        reflection.enable_server_reflection(
+            (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server
+        )
+        self.port = self._bind(f"{config.host}:{config.port}")
+        self.metrics_port: int | None = None
+
+    def _interceptors(self) -> list[grpc.ServerInterceptor]:
+        tokens = self.config.tokens()
+        if not tokens:
+            return []
+        refused = self.metrics.responses
+        return [TokenAuthInterceptor(tokens, lambda m: refused.labels(m, "UNAUTHENTICATED").inc())]
+
+    def _bind(self, address: str) -> int:
+        tls = self.config.tls
+        if tls is None:
+            port = self.server.add_insecure_port(address)
+        else:
+            creds = grpc.ssl_server_credentials(
+                [(tls.key.read_bytes(), tls.cert.read_bytes())],
+                root_certificates=tls.client_ca.read_bytes() if tls.client_ca else None,
+                require_client_auth=tls.client_ca is not None,
+            )
+            port = self.server.add_secure_port(address, creds)
+        if port == 0:
+            raise OSError(f"could not bind {address}")
+        return port
+
+    @property
+    def target(self) -> str:
+        host = self.config.host if self.config.host not in ("0.0.0.0", "[::]") else "127.0.0.1"
+        return f"{host}:{self.port}"
+
+    def start(self) -> PolicyServer:
+        """Start, warm every model up, then report SERVING (per model, then overall)."""
+        for service in ("", SERVICE_NAME, *map(model_health_name, self.models)):
+            self.health.set(service, health_pb2.HealthCheckResponse.NOT_SERVING)
+        self.server.start()
+        for name, handle in self.models.items():
+            handle.warm_up()
+            self.health.set(model_health_name(name), health_pb2.HealthCheckResponse.SERVING)
+        self.health.set("", health_pb2.HealthCheckResponse.SERVING)
+        self.health.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
+        if self.config.metrics_port is not None:
+            self.metrics_port = self.metrics.serve_http(
+                self.config.metrics_port, self.config.metrics_host
+            )
+        return self
+
+    def drain(self, grace_s: float | None = None) -> None:
+        """NOT_SERVING, refuse new work, let in-flight requests finish, then stop."""
+        self.servicer.draining.set()
+        self.health.enter_graceful_shutdown()  # every service reports NOT_SERVING
+        self.server.stop(self.config.drain_s if grace_s is None else grace_s).wait()
+        self.close()
+
+    def stop(self) -> None:
+        self.server.stop(0).wait()
+        self.close()
+
+    def close(self) -> None:
+        self.sessions.shutdown()
+        for handle in self.models.values():
+            handle.batcher.close()

@@ -1,0 +1,70 @@
+"""Bearer-token authentication as a server interceptor.
+
+Clients send ``authorization: Bearer <token>`` metadata. Health checks and reflection stay
+open, so load balancers and grpcurl work without a token; every PolicyService method needs
+one.
+"""
+
+from __future__ import annotations
+
+import hmac
+from collections.abc import Callable
+from typing import Any
+
+import grpc
+
+OPEN_PREFIXES = ("/grpc.health.v1.", "/grpc.reflection.")
+
+
+def _token(metadata: Any) -> str | None:
+    for key, value in metadata or ():
+        if key == "authorization" and isinstance(value, str) and value.startswith("Bearer "):
+            return value[len("Bearer ") :]
+    return None
+
+
+class TokenAuthInterceptor(grpc.ServerInterceptor):
+    def __init__(self, tokens: frozenset[str], on_refusal: Callable[[str], None]) -> None:
+        self.tokens = tokens
+        self.on_refusal = on_refusal
+
+    def _valid(self, token: str | None) -> bool:
+        # Constant-time comparison against every accepted token.
+        return token is not None and any(
+            hmac.compare_digest(token.encode(), t.encode()) for t in self.tokens
+        )
+
+    def intercept_service(self, continuation, handler_call_details):
+        method = handler_call_details.method
+        handler = continuation(handler_call_details)
+        if handler is None or method.startswith(OPEN_PREFIXES):
+            return handler
+        token = _token(handler_call_details.invocation_metadata)
+        if self._valid(token):
+            return handler
+        self.on_refusal(method)
+        message = (
+            "missing bearer token: send metadata 'authorization: Bearer <token>'"
+            if token is None
+            else "invalid bearer token"
+        )
+
+        def refuse(request: Any, context: grpc.ServicerContext) -> Any:
+            context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+
+        # Same shape of handler as the real one, so streaming methods are refused too.
+        if handler.unary_unary:
+            return grpc.unary_unary_rpc_method_handler(
+                refuse, handler.request_deserializer, handler.response_serializer
+            )
+        if handler.stream_stream:
+            return grpc.stream_stream_rpc_method_handler(
+                refuse, handler.request_deserializer, handler.response_serializer
+            )
+        if handler.unary_stream:
+            return grpc.unary_stream_rpc_method_handler(
+                refuse, handler.request_deserializer, handler.response_serializer
+            )
+        return grpc.stream_unary_rpc_method_handler(
+            refuse, handler.request_deserializer, handler.response_serializer
+        )

@@ -1,0 +1,109 @@
+"""The server's configuration: one validated file (JSON) plus command-line overrides.
+
+An invalid value is refused at start-up with the field name and the reason. Model paths come
+from here only: no request can make the server load a file.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field, ValidationError, model_validator
+
+from xil_server.config import Strict, set_override
+
+
+class TLSConfig(Strict):
+    cert: Path = Field(description="PEM server certificate (chain)")
+    key: Path = Field(description="PEM private key of the certificate")
+    client_ca: Path | None = Field(None, description="PEM CA: require client certificates (mTLS)")
+
+    @model_validator(mode="after")
+    def _files_exist(self) -> TLSConfig:
+        for name in ("cert", "key", "client_ca"):
+            path = getattr(self, name)
+            if path is not None and not Path(path).is_file():
+                raise ValueError(f"tls.{name}: {path} is not a file")
+        return self
+
+
+class BatchingConfig(Strict):
+    """Concurrent requests for the same model and step count run as one batch."""
+
+    max_batch_size: int = Field(16, ge=1, description="1 turns batching off")
+    max_wait_ms: float = Field(2.0, ge=0, description="how long a batch waits to fill up")
+
+
+class SessionLimits(Strict):
+    max_sessions: int = Field(256, ge=1, description="concurrent StreamActions sessions")
+    idle_timeout_s: float = Field(300.0, gt=0, description="a silent session is closed after")
+
+
+class ServerConfig(Strict):
+    host: str = "127.0.0.1"
+    port: int = Field(50051, ge=0, le=65535)
+    model: Path | None = Field(None, description="one model directory (default: shipped model)")
+    models: Path | None = Field(None, description="a repository: one model per subdirectory")
+    model_name: str | None = Field(None, description="name of `model` (default: its config name)")
+    default_model: str | None = Field(None, description="model of requests that name none")
+    threads: int | None = Field(1, ge=1, description="runtime intra-op threads per model")
+    device: str = "cpu"
+    max_message_bytes: int = Field(64 << 20, ge=1024, description="both directions")
+    max_tensor_elements: int = Field(1 << 24, ge=1)
+    max_concurrent_rpcs: int = Field(512, ge=1, description="beyond: RESOURCE_EXHAUSTED")
+    max_workers: int = Field(600, ge=1, description="RPC threads (one per active stream)")
+    batching: BatchingConfig = BatchingConfig()
+    sessions: SessionLimits = SessionLimits()
+    auth_tokens: tuple[str, ...] = Field((), description="accepted bearer tokens; empty: no auth")
+    auth_token_file: Path | None = Field(None, description="one accepted token per line")
+    tls: TLSConfig | None = None
+    metrics_port: int | None = Field(None, ge=0, le=65535, description="Prometheus /metrics")
+    metrics_host: str = "127.0.0.1"
+    drain_s: float = Field(10.0, ge=0, description="grace period for in-flight work on SIGTERM")
+
+    @model_validator(mode="after")
+    def _check(self) -> ServerConfig:
+        if self.model is not None and self.models is not None:
+            raise ValueError("give either model (one directory) or models (a repository), not both")
+        if self.models is not None and not Path(self.models).is_dir():
+            raise ValueError(f"models: {self.models} is not a directory")
+        if self.auth_token_file is not None and not Path(self.auth_token_file).is_file():
+            raise ValueError(f"auth_token_file: {self.auth_token_file} is not a file")
+        if self.max_concurrent_rpcs > self.max_workers:
+            raise ValueError(
+                f"max_concurrent_rpcs ({self.max_concurrent_rpcs}) exceeds max_workers "
+                f"({self.max_workers}): streams beyond the worker count would hang"
+            )
+        return self
+
+    def tokens(self) -> frozenset[str]:
+        tokens = set(self.auth_tokens)
+        if self.auth_token_file is not None:
+            lines = Path(self.auth_token_file).read_text().splitlines()
+            tokens.update(line.strip() for line in lines if line.strip())
+        return frozenset(tokens)
+
+
+class ConfigError(ValueError):
+    pass
+
+
+def load_server_config(file: Path | None, overrides: dict[str, Any]) -> ServerConfig:
+    """``file`` (JSON) then ``overrides`` (dotted keys, e.g. ``batching.max_batch_size``)."""
+    raw: dict[str, Any] = {}
+    if file is not None:
+        try:
+            raw = json.loads(Path(file).read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ConfigError(f"{file}: cannot read the server config ({err})") from None
+    for key, value in overrides.items():
+        if value is not None:
+            set_override(raw, key, value)
+    try:
+        return ServerConfig.model_validate(raw)
+    except ValidationError as err:
+        where = f"{file}: " if file else ""
+        lines = [f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in err.errors()]
+        raise ConfigError(f"{where}invalid server config: " + "; ".join(lines)) from None
