@@ -1,15 +1,25 @@
 """A small client for ``xil.v1.PolicyService``: check the policy's contract once, then
 ``predict`` (unary, stateless) or run a :class:`Session` over ``StreamActions``.
 
+Resilience: unary calls carry a default deadline, wait for the channel to be ready (so they
+ride out a server restart within that deadline) and are retried on UNAVAILABLE with
+exponential backoff by gRPC's own retry policy. A :class:`Session` that loses its stream
+reconnects, replays its last ``obs_history`` frames and continues the episode.
+
 Needs grpcio + numpy only.
 """
 
 from __future__ import annotations
 
+import json
 import queue
 import threading
+import time
+from collections import deque
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import grpc
 import numpy as np
@@ -19,6 +29,25 @@ from xil.v1 import policy_pb2 as pb
 from xil.v1 import policy_pb2_grpc as pb_grpc
 
 MAX_MESSAGE_BYTES = 64 << 20
+
+# gRPC's retry policy for every PolicyService method: UNAVAILABLE only (the request was not
+# processed), 5 attempts, 0.1 s .. 2 s exponential backoff with jitter.
+RETRY_SERVICE_CONFIG = json.dumps(
+    {
+        "methodConfig": [
+            {
+                "name": [{"service": "xil.v1.PolicyService"}],
+                "retryPolicy": {
+                    "maxAttempts": 5,
+                    "initialBackoff": "0.1s",
+                    "maxBackoff": "2s",
+                    "backoffMultiplier": 2,
+                    "retryableStatusCodes": ["UNAVAILABLE"],
+                },
+            }
+        ]
+    }
+)
 
 
 class PolicyError(RuntimeError):
@@ -53,18 +82,48 @@ def _options(steps: int | None, seed: int | None, model: str) -> pb.RequestOptio
     return opts
 
 
+def _error(err: grpc.RpcError) -> PolicyError:
+    return PolicyError(err.code(), err.details() or "")
+
+
 class PolicyClient:
-    def __init__(self, target: str, model: str = "", timeout_s: float = 30.0) -> None:
+    """``tls_ca``: PEM CA that signed the server's certificate (enables TLS);
+    ``tls_cert``/``tls_key``: client certificate for mutual TLS; ``token``: bearer token."""
+
+    def __init__(
+        self,
+        target: str,
+        model: str = "",
+        timeout_s: float = 30.0,
+        token: str | None = None,
+        tls_ca: Path | None = None,
+        tls_cert: Path | None = None,
+        tls_key: Path | None = None,
+        tls_server_name: str | None = None,
+    ) -> None:
         self.target = target
         self.model = model
         self.timeout_s = timeout_s
-        self.channel = grpc.insecure_channel(
-            target,
-            options=[
-                ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
-                ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-            ],
+        self.metadata: tuple[tuple[str, str], ...] = (
+            (("authorization", f"Bearer {token}"),) if token else ()
         )
+        options: list[tuple[str, Any]] = [
+            ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+            ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+            ("grpc.enable_retries", 1),
+            ("grpc.service_config", RETRY_SERVICE_CONFIG),
+        ]
+        if tls_ca is None:
+            self.channel = grpc.insecure_channel(target, options=options)
+        else:
+            if tls_server_name:
+                options.append(("grpc.ssl_target_name_override", tls_server_name))
+            creds = grpc.ssl_channel_credentials(
+                root_certificates=Path(tls_ca).read_bytes(),
+                private_key=Path(tls_key).read_bytes() if tls_key else None,
+                certificate_chain=Path(tls_cert).read_bytes() if tls_cert else None,
+            )
+            self.channel = grpc.secure_channel(target, creds, options=options)
         self.stub = pb_grpc.PolicyServiceStub(self.channel)
         self._info: pb.PolicyInfo | None = None
 
@@ -88,11 +147,16 @@ class PolicyClient:
             )
         return self._info
 
+    def list_policies(self) -> pb.ListPoliciesResponse:
+        return self._call(self.stub.ListPolicies, pb.ListPoliciesRequest())
+
     def _call(self, method, request):
         try:
-            return method(request, timeout=self.timeout_s)
+            return method(
+                request, timeout=self.timeout_s, metadata=self.metadata, wait_for_ready=True
+            )
         except grpc.RpcError as err:
-            raise PolicyError(err.code(), err.details() or "") from None
+            raise _error(err) from None
 
     def prepare(self, obs: Mapping[str, np.ndarray]) -> dict[str, pb.Tensor]:
         """Select the keys the policy declares and cast to its dtypes; a missing key or a
@@ -103,7 +167,7 @@ class PolicyClient:
                 raise KeyError(f"observation {spec.name!r} needed by the policy is missing")
             array = np.asarray(obs[spec.name], dtype=spec.dtype)
             frame = tuple(spec.shape)
-            if array.shape[-len(frame) :] != frame if frame else False:
+            if frame and array.shape[-len(frame) :] != frame:
                 raise ValueError(
                     f"observation {spec.name!r}: shape {array.shape}, frame {frame} expected"
                 )
@@ -128,21 +192,32 @@ class PolicyClient:
     def session(
         self, instruction: str = "", steps: int | None = None, seed: int | None = None
     ) -> Session:
-        session = Session(self)
-        session.reset(instruction, steps=steps, seed=seed)
-        return session
+        return Session(self, instruction, steps=steps, seed=seed)
 
 
 class Session:
-    """One robot session over ``StreamActions``: the server keeps the observation history."""
+    """One robot session over ``StreamActions``: the server keeps the observation history.
 
-    def __init__(self, client: PolicyClient) -> None:
+    If the stream breaks (server restarted, connection lost), the next call reconnects (up to
+    ``reconnects`` times, each waiting for the server up to the client's timeout), sends the
+    reset again and replays the last ``obs_history`` frames, then continues the episode.
+    """
+
+    def __init__(
+        self,
+        client: PolicyClient,
+        instruction: str = "",
+        steps: int | None = None,
+        seed: int | None = None,
+        reconnects: int = 3,
+    ) -> None:
         self.client = client
-        self._requests: queue.Queue[pb.StreamRequest | None] = queue.Queue()
+        self.reconnects = reconnects
+        self.reconnected = 0
+        self._reset = pb.Reset(instruction=instruction, options=_options(steps, seed, client.model))
+        self._history: deque[pb.Frame] = deque(maxlen=max(1, client.info.obs_history))
         self._lock = threading.Lock()
-        self._responses: Iterator[pb.StreamResponse] = client.stub.StreamActions(
-            iter(self._requests.get, None)
-        )
+        self._open()
 
     def __enter__(self) -> Session:
         return self
@@ -150,24 +225,58 @@ class Session:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def _open(self) -> None:
+        self._requests: queue.Queue[pb.StreamRequest | None] = queue.Queue()
+        self._responses: Iterator[pb.StreamResponse] = self.client.stub.StreamActions(
+            iter(self._requests.get, None), metadata=self.client.metadata, wait_for_ready=True
+        )
+        self._send(pb.StreamRequest(reset=self._reset))
+
+    def _send(self, request: pb.StreamRequest) -> pb.StreamResponse:
+        self._requests.put(request)
+        response = next(self._responses)
+        if response.HasField("error"):
+            code = _CODES.get(response.error.code, grpc.StatusCode.UNKNOWN)
+            raise PolicyError(code, response.error.message)
+        return response
+
     def _exchange(self, request: pb.StreamRequest) -> pb.StreamResponse:
         with self._lock:  # one request, one response: keep them paired
-            self._requests.put(request)
+            for attempt in range(self.reconnects + 1):
+                try:
+                    return self._send(request)
+                except grpc.RpcError as err:
+                    if err.code() != grpc.StatusCode.UNAVAILABLE or attempt == self.reconnects:
+                        raise _error(err) from None
+                self._reconnect()
+        raise AssertionError("unreachable")
+
+    def _reconnect(self) -> None:
+        """A new stream with the episode's reset and its last frames (no chunks computed)."""
+        self.close()
+        deadline = time.monotonic() + self.client.timeout_s
+        while True:
             try:
-                response = next(self._responses)
+                self._open()
+                for frame in self._history:
+                    replay = pb.Frame(observations=frame.observations, predict=False)
+                    self._send(pb.StreamRequest(frame=replay))
+                self.reconnected += 1
+                return
             except grpc.RpcError as err:
-                raise PolicyError(err.code(), err.details() or "") from None
-        if response.HasField("error"):
-            raise PolicyError(
-                _CODES.get(response.error.code, grpc.StatusCode.UNKNOWN), response.error.message
-            )
-        return response
+                if err.code() != grpc.StatusCode.UNAVAILABLE or time.monotonic() > deadline:
+                    raise _error(err) from None
+                time.sleep(0.2)
 
     def reset(
         self, instruction: str = "", steps: int | None = None, seed: int | None = None
     ) -> None:
-        opts = _options(steps, seed, self.client.model)
-        self._exchange(pb.StreamRequest(reset=pb.Reset(instruction=instruction, options=opts)))
+        """Start a new episode on the same stream."""
+        self._reset = pb.Reset(
+            instruction=instruction, options=_options(steps, seed, self.client.model)
+        )
+        self._history.clear()
+        self._exchange(pb.StreamRequest(reset=self._reset))
 
     def step(
         self, frame: Mapping[str, np.ndarray], predict: bool = True, steps: int | None = None
@@ -177,6 +286,7 @@ class Session:
         if steps is not None:
             msg.options.denoising_steps = steps
         response = self._exchange(pb.StreamRequest(frame=msg))
+        self._history.append(msg)
         return _chunk(response.chunk) if response.HasField("chunk") else None
 
     def close(self) -> None:

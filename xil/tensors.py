@@ -23,6 +23,10 @@ class TensorError(ValueError):
     """A tensor message that cannot be decoded, or does not match what was expected."""
 
 
+class TensorTooLarge(TensorError):
+    """A tensor with more elements than the receiver accepts."""
+
+
 def encode(array: np.ndarray | float | int) -> pb.Tensor:
     """Encode an array (0-d scalars included) without per-element work."""
     arr = np.asarray(array)
@@ -47,7 +51,7 @@ def decode(msg: pb.Tensor, name: str = "tensor", max_elements: int = 1 << 26) ->
     for d in shape:
         count *= d
     if count > max_elements:
-        raise TensorError(f"{name}: {count} elements exceed the limit of {max_elements}")
+        raise TensorTooLarge(f"{name}: {count} elements exceed the limit of {max_elements}")
     expected = count * dtype.itemsize
     if len(msg.data) != expected:
         raise TensorError(

@@ -51,6 +51,8 @@ def _check_keys(received: Mapping[str, pb.Tensor], spec: PolicySpec) -> None:
 def _decode(name: str, msg: pb.Tensor, spec: ObservationSpec, max_elements: int) -> np.ndarray:
     try:
         array = tensors.decode(msg, f"observation {name!r}", max_elements)
+    except tensors.TensorTooLarge as err:
+        raise RequestError(grpc.StatusCode.RESOURCE_EXHAUSTED, str(err)) from None
     except tensors.TensorError as err:
         raise invalid(str(err)) from None
     if array.dtype != np.dtype(spec.dtype):
