@@ -61,5 +61,6 @@ def serve(config: ServerConfig, ready_file: Path | None = None) -> None:
     signal.signal(signal.SIGINT, on_signal)
     stop.wait()
     print(f"xil serve: draining (up to {config.drain_s:g} s for in-flight requests)", flush=True)
-    server.drain()
-    print("xil serve: stopped", flush=True)
+    finished = server.drain()
+    left = "" if finished else " (grace period over: open work was cancelled)"
+    print(f"xil serve: stopped{left}", flush=True)

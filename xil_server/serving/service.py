@@ -9,6 +9,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent import futures
+from contextlib import contextmanager
 from typing import TypeVar
 
 import grpc
@@ -119,6 +120,24 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         self.metrics = metrics
         self.sessions = sessions
         self.draining = threading.Event()
+        self._in_flight = 0
+        self._idle = threading.Condition()
+
+    @contextmanager
+    def in_flight(self) -> Iterator[None]:
+        """Counts requests and open streams, so a drain can wait for them."""
+        with self._idle:
+            self._in_flight += 1
+        try:
+            yield
+        finally:
+            with self._idle:
+                self._in_flight -= 1
+                self._idle.notify_all()
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        with self._idle:
+            return self._idle.wait_for(lambda: self._in_flight == 0, timeout=timeout_s)
 
     # ------------------------------------------------------------------ helpers
 
@@ -170,6 +189,12 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
     def Predict(
         self, request: pb.PredictRequest, context: grpc.ServicerContext
     ) -> pb.PredictResponse:
+        with self.in_flight():
+            return self._predict(request, context)
+
+    def _predict(
+        self, request: pb.PredictRequest, context: grpc.ServicerContext
+    ) -> pb.PredictResponse:
         def body() -> pb.PredictResponse:
             self._refuse_if_draining()
             start = time.perf_counter()
@@ -189,6 +214,12 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         return self._unary("Predict", context, body)
 
     def StreamActions(
+        self, request_iterator: Iterator[pb.StreamRequest], context: grpc.ServicerContext
+    ) -> Iterator[pb.StreamResponse]:
+        with self.in_flight():
+            yield from self._stream(request_iterator, context)
+
+    def _stream(
         self, request_iterator: Iterator[pb.StreamRequest], context: grpc.ServicerContext
     ) -> Iterator[pb.StreamResponse]:
         try:
@@ -338,12 +369,16 @@ class PolicyServer:
             )
         return self
 
-    def drain(self, grace_s: float | None = None) -> None:
-        """NOT_SERVING, refuse new work, let in-flight requests finish, then stop."""
+    def drain(self, grace_s: float | None = None) -> bool:
+        """NOT_SERVING, refuse new work (UNAVAILABLE), let in-flight requests and open
+        sessions finish within the grace period, then stop. Health checks are answered all
+        along, so a load balancer sees NOT_SERVING. Returns whether everything finished."""
         self.servicer.draining.set()
         self.health.enter_graceful_shutdown()  # every service reports NOT_SERVING
-        self.server.stop(self.config.drain_s if grace_s is None else grace_s).wait()
+        finished = self.servicer.wait_idle(self.config.drain_s if grace_s is None else grace_s)
+        self.server.stop(0).wait()
         self.close()
+        return finished
 
     def stop(self) -> None:
         self.server.stop(0).wait()
