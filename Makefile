@@ -34,7 +34,10 @@ proto: install
 	$(PY) scripts/gen_proto.py
 
 bench: install
-	$(PY) benchmarks/serve_overhead.py
+	$(PY) -m benchmarks.serve_overhead
+	$(PY) -m benchmarks.runtimes
+	$(PY) -m benchmarks.batching
+	$(PY) -m benchmarks.load
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -9,7 +9,7 @@ The paper-sized model (embedding 256, 8 decoder-only layers, two 128 px RGB came
 separate ResNet-18 trunks, plus the Lift state) has random weights: latency does not depend
 on them.
 
-    python benchmarks/runtimes.py [--threads 2] [--seconds 4]
+    python -m benchmarks.runtimes [--threads 2] [--seconds 4]
 """
 
 from __future__ import annotations
@@ -22,46 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, save_checkpoint
-from xil_server.config import ObservationSpec, PolicyConfig, PolicySpec
+from benchmarks.common import paper_sized_model
 from xil_server.export.onnx import export_model
-from xil_server.normalization import Normalizer
 from xil_server.runtime.engine import PolicyEngine, example_observations, load_engine
 from xil_server.serving.server import default_model_dir
-
-STATE = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "cube_pos": 3}
-
-
-def paper_sized_model(out: Path) -> Path:
-    import torch
-
-    from xil_server.policy import Policy
-
-    cams = ("agentview_image", "robot0_eye_in_hand_image")
-    observations = [ObservationSpec(name=k, shape=(d,)) for k, d in STATE.items()]
-    observations += [ObservationSpec(name=c, shape=(128, 128, 3), dtype="uint8") for c in cams]
-    spec = PolicySpec(observations=tuple(observations), action_dim=7, task="Lift")
-    config = PolicyConfig.model_validate(
-        {
-            "dim": 256,
-            "encoders": [
-                {"type": "resnet", "keys": list(cams), "depth": 18},
-                {"type": "state", "keys": list(STATE)},
-            ],
-            "backbone": {"type": "transformer", "n_heads": 8},
-            "architecture": {"type": "decoder_only", "n_layers": 8},
-        }
-    )
-    torch.manual_seed(0)
-    policy = Policy(config, spec)
-    rng = np.random.default_rng(0)
-    stats = {k: rng.normal(size=(64, d)).astype(np.float32) for k, d in STATE.items()}
-    normalizer = Normalizer.fit(stats, rng.uniform(-1, 1, (64, 7)), config.normalization)
-    meta = CheckpointMeta(
-        format_version=FORMAT_VERSION, name="paper-sized", policy=config, spec=spec
-    )
-    weights = {k: v.numpy() for k, v in policy.state_dict().items()}
-    return save_checkpoint(out, meta, weights, normalizer)
 
 
 def time_pair(

@@ -1,0 +1,87 @@
+"""Shared by the benchmarks: an ``xil serve`` subprocess and its memory."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, save_checkpoint
+from xil_server.config import ObservationSpec, PolicyConfig, PolicySpec
+from xil_server.normalization import Normalizer
+
+
+def start_server(args: list[str]) -> tuple[subprocess.Popen[bytes], str]:
+    """``xil serve ARGS --port 0`` in its own process; returns it and its target when serving."""
+    ready = Path(tempfile.mkdtemp()) / "port"
+    cmd = [sys.executable, "-m", "xil_cli", "serve", "--port", "0", "--ready-file", str(ready)]
+    proc = subprocess.Popen([*cmd, *args], stdout=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not ready.exists():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError("the server did not start")
+        time.sleep(0.05)
+    return proc, f"127.0.0.1:{ready.read_text().strip()}"
+
+
+def stop_server(proc: subprocess.Popen[bytes]) -> None:
+    proc.terminate()
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def rss_mb(pid: int) -> float:
+    """Resident memory of a process (Linux /proc)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no VmRSS for pid {pid}")
+
+
+def percentiles(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": float("nan"), "p95": float("nan"), "p99": float("nan")}
+    p50, p95, p99 = np.percentile(values, [50, 95, 99])
+    return {"p50": round(float(p50), 3), "p95": round(float(p95), 3), "p99": round(float(p99), 3)}
+
+
+STATE = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "cube_pos": 3}
+
+
+def paper_sized_model(out: Path) -> Path:
+    import torch
+
+    from xil_server.policy import Policy
+
+    cams = ("agentview_image", "robot0_eye_in_hand_image")
+    observations = [ObservationSpec(name=k, shape=(d,)) for k, d in STATE.items()]
+    observations += [ObservationSpec(name=c, shape=(128, 128, 3), dtype="uint8") for c in cams]
+    spec = PolicySpec(observations=tuple(observations), action_dim=7, task="Lift")
+    config = PolicyConfig.model_validate(
+        {
+            "dim": 256,
+            "encoders": [
+                {"type": "resnet", "keys": list(cams), "depth": 18},
+                {"type": "state", "keys": list(STATE)},
+            ],
+            "backbone": {"type": "transformer", "n_heads": 8},
+            "architecture": {"type": "decoder_only", "n_layers": 8},
+        }
+    )
+    torch.manual_seed(0)
+    policy = Policy(config, spec)
+    rng = np.random.default_rng(0)
+    stats = {k: rng.normal(size=(64, d)).astype(np.float32) for k, d in STATE.items()}
+    normalizer = Normalizer.fit(stats, rng.uniform(-1, 1, (64, 7)), config.normalization)
+    meta = CheckpointMeta(
+        format_version=FORMAT_VERSION, name="paper-sized", policy=config, spec=spec
+    )
+    weights = {k: v.numpy() for k, v in policy.state_dict().items()}
+    return save_checkpoint(out, meta, weights, normalizer)
