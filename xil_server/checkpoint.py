@@ -74,6 +74,16 @@ def float_keys(spec: PolicySpec) -> list[str]:
     return [o.name for o in spec.observations if np.issubdtype(np.dtype(o.dtype), np.floating)]
 
 
+def publish_permissions(directory: Path) -> None:
+    """mkdtemp makes a private (0700) directory; a model directory is meant to be shared
+    (e.g. mounted read-only into a container running as another user)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    directory.chmod(0o777 & ~umask)
+    for file in directory.iterdir():
+        file.chmod(0o666 & ~umask)
+
+
 def save_checkpoint(
     path: Path, meta: CheckpointMeta, weights: dict[str, np.ndarray], normalizer: Normalizer
 ) -> Path:
@@ -87,6 +97,7 @@ def save_checkpoint(
             {k: np.asarray(v, order="C") for k, v in weights.items()}, str(tmp / WEIGHTS_FILE)
         )
         save_file(normalizer.to_tensors(), str(tmp / NORMALIZER_FILE))
+        publish_permissions(tmp)
         if path.exists():
             old = path.with_name(f".{path.name}.old")
             shutil.rmtree(old, ignore_errors=True)

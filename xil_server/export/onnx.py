@@ -26,6 +26,7 @@ from xil_server.checkpoint import (
     NORMALIZER_FILE,
     Checkpoint,
     load_checkpoint,
+    publish_permissions,
 )
 from xil_server.policy import Policy
 from xil_server.runtime.engine import PolicyEngine, example_observations
@@ -145,6 +146,7 @@ def export_model(
                   "source": str(model), "check_batch": CHECK_BATCH}  # fmt: skip
         meta = ckpt.meta.model_copy(update={"export": record})
         (tmp / CONFIG_FILE).write_text(meta.model_dump_json(indent=2) + "\n")
+        publish_permissions(tmp)
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)
