@@ -402,3 +402,22 @@ def test_unary_calls_wait_out_a_short_outage(tiny_model: Path, tmp_path: Path) -
             for p in holder:
                 p.kill()
                 p.wait()
+
+
+def test_concurrent_rpc_cap(slow_model: Path) -> None:
+    config = ServerConfig(port=0, max_concurrent_rpcs=1, max_workers=4)
+    server = PolicyServer({"slow": load_engine(slow_model, threads=1)}, config).start()
+    try:
+        window = observation(SPEC, (2,))
+        with PolicyClient(server.target, timeout_s=120) as client:
+            slow = threading.Thread(target=lambda: client.predict(window, steps=SLOW_STEPS))
+            slow.start()
+            time.sleep(0.2)  # the one allowed RPC is in flight
+            stub = pb_grpc.PolicyServiceStub(grpc.insecure_channel(server.target))
+            with pytest.raises(grpc.RpcError) as info:
+                stub.GetPolicyInfo(pb.GetPolicyInfoRequest(), timeout=10)
+            assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            slow.join()
+            assert client.predict(window).actions.shape == (4, 7)  # capacity is back
+    finally:
+        server.stop()
