@@ -24,6 +24,10 @@ from xil_server.serving.config import ServerConfig
 from xil_server.serving.service import PolicyServer
 
 ROOT = Path(__file__).resolve().parent.parent
+
+# The test models are tiny: one thread is faster, and several times faster when other work
+# shares the two cores (a second spinning thread then waits for a core).
+torch.set_num_threads(1)
 SHIPPED_MODEL = ROOT / "models" / "lift-state-beso"
 
 SPEC = PolicySpec(
@@ -43,6 +47,7 @@ VISION_SPEC = SPEC.model_copy(
             *SPEC.observations,
             ObservationSpec(name="agentview", shape=(32, 32, 3), dtype="uint8"),
             ObservationSpec(name="wrist", shape=(32, 32, 3), dtype="uint8"),
+            ObservationSpec(name="pointcloud", shape=(64, 6)),
         )
     }
 )
@@ -51,6 +56,8 @@ VISION_SPEC = SPEC.model_copy(
 ENCODER_EXAMPLES: dict[str, dict[str, object]] = {
     "state": {"type": "state", "keys": ["eef_pos", "gripper", "hinge"], "hidden_dim": 32},
     "resnet": {"type": "resnet", "keys": ["agentview", "wrist"], "depth": 18, "shared": False},
+    "dp3": {"type": "dp3", "n_samples": 32, "use_rgb": True},
+    "point_attention": {"type": "point_attention", "n_layers": 2, "width": 32, "n_samples": 16},
 }
 
 

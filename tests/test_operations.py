@@ -75,14 +75,18 @@ def test_sigterm_drains_without_losing_an_in_flight_request(
     # Generous limits: on a busy machine the slow request takes longer, never too little.
     proc, target = start(["--model", str(slow_model), "--port", "0", "--drain-s", "120"], tmp_path)
     result: dict[str, object] = {}
+    sending = threading.Event()
 
     def slow_request() -> None:
         with PolicyClient(target, timeout_s=120) as client:
+            _ = client.info  # connected, contract fetched: the next call goes straight out
+            sending.set()
             result["chunk"] = client.predict(observation(SPEC, (2,)), steps=SLOW_STEPS)
 
     thread = threading.Thread(target=slow_request)
     thread.start()
-    time.sleep(0.4)  # the request is being denoised
+    assert sending.wait(timeout=60)
+    time.sleep(0.3)  # the request is being denoised (it takes over a second)
     proc.send_signal(signal.SIGTERM)
     deadline = time.monotonic() + 5
     while health_status(target) != health_pb2.HealthCheckResponse.NOT_SERVING:

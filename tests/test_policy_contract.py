@@ -46,9 +46,20 @@ HEAD_EXAMPLES: dict[str, dict[str, object]] = {
 
 
 def combo(backbone: str, architecture: str, head: str) -> PolicyConfig:
+    # Backbone- and architecture-specific fields; a member not listed runs at its defaults.
+    # The Transformer encoder-decoder runs with cross-attention, its superset variant.
+    backbones: dict[str, dict[str, object]] = {"transformer": {"n_heads": 2}}
+    architectures: dict[str, dict[str, object]] = {
+        "decoder_only": {"n_layers": 2},
+        "encoder_decoder": {
+            "n_encoder_layers": 1,
+            "n_decoder_layers": 2,
+            "cross_attention": backbone == "transformer",
+        },
+    }
     return tiny_config(
-        backbone={"type": backbone, **({"n_heads": 2} if backbone == "transformer" else {})},
-        architecture={"type": architecture, "n_layers": 2},
+        backbone={"type": backbone, **backbones.get(backbone, {})},
+        architecture={"type": architecture, **architectures.get(architecture, {})},
         head=HEAD_EXAMPLES[head],
     )
 
@@ -202,3 +213,29 @@ def test_normalizer_statistics_are_used(tmp_path: Path) -> None:
     engine.normalizer = Normalizer.fit(other_obs, other_actions, engine.config.normalization)
     b = engine.predict(obs, 4, [np.random.default_rng(0)]).actions
     assert not np.allclose(a, b)
+
+
+def test_furthest_point_sampling() -> None:
+    from xil_server.encoders.pointcloud import furthest_point_sampling
+
+    # Two tight clusters and one outlier: 3 samples must hit all three groups.
+    rng = np.random.default_rng(0)
+    a = rng.normal(0, 0.01, (20, 3))
+    b = rng.normal(0, 0.01, (20, 3)) + np.array([1.0, 0.0, 0.0])
+    points = torch.tensor(np.concatenate([a, b, [[0, 5, 0]]]), dtype=torch.float32)[None]
+    points = torch.cat([points, points.flip(1)])  # batch of 2, different point order
+    out = furthest_point_sampling(points, 3)
+    assert out.shape == (2, 3, 3)
+    for row in out:
+        groups = {int(p[1] > 2) * 2 or int(p[0] > 0.5) for p in row}
+        assert groups == {0, 1, 2}
+
+
+def test_point_encoders_ignore_point_order() -> None:
+    for name in ("dp3", "point_attention"):
+        cfg = tiny_config(encoders=[{**ENCODER_EXAMPLES[name], "n_samples": None}])
+        policy = Policy(cfg, VISION_SPEC).eval()
+        obs = torch_obs(VISION_SPEC, (2, cfg.obs_history))
+        shuffled = dict(obs, pointcloud=obs["pointcloud"][:, :, torch.randperm(64)])
+        (enc,) = policy.encoders
+        torch.testing.assert_close(enc(obs), enc(shuffled), atol=1e-5, rtol=1e-5)

@@ -36,7 +36,10 @@ def ideal(head: HeadConfig) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         assert isinstance(head, DDPMConfig)
         t = round(float(level[0]) * head.train_timesteps)
         abar = ddpm_alphas_cumprod(head)[t]
-        return ((x - np.sqrt(abar) * TARGET) / np.sqrt(1 - abar)).astype(np.float32)
+        eps = (x - np.sqrt(abar) * TARGET) / np.sqrt(1 - abar)
+        if head.prediction == "v":
+            return (np.sqrt(abar) * eps - np.sqrt(1 - abar) * TARGET).astype(np.float32)
+        return eps.astype(np.float32)
 
     def rf(x: np.ndarray, level: np.ndarray) -> np.ndarray:
         return ((x - TARGET) / level[0]).astype(np.float32)  # v = eps - a = (x_t - a) / t
@@ -53,12 +56,13 @@ HEADS = [
     BesoConfig(max_steps=32, sampler="euler_ancestral"),
     DDPMConfig(train_timesteps=32),
     DDPMConfig(train_timesteps=32, eta=1.0, beta_schedule="linear"),
+    DDPMConfig(train_timesteps=32, prediction="epsilon", clip_sample=None),
     RFConfig(max_steps=32),
     BCConfig(),
 ]
 
 
-@pytest.mark.parametrize("head", HEADS, ids=lambda h: f"{h.type}")
+@pytest.mark.parametrize("head", HEADS, ids=lambda h: h.type + getattr(h, "prediction", ""))
 @pytest.mark.parametrize("steps", [1, 4, 16, 32])
 def test_ideal_denoiser_recovers_the_data_point(head: HeadConfig, steps: int) -> None:
     if steps > step_range(head).max:

@@ -67,13 +67,47 @@ class ResNetEncoderConfig(Strict):
     shared: bool = Field(False, description="one trunk for every camera")
 
 
-EncoderConfig = Annotated[StateEncoderConfig | ResNetEncoderConfig, Field(discriminator="type")]
+class _PointCloudBase(Strict):
+    key: str = "pointcloud"
+    # Furthest point sampling down to this many points first (None: use all points).
+    n_samples: int | None = Field(None, ge=1)
+    use_rgb: bool = Field(False, description="points are (x, y, z, r, g, b), not (x, y, z)")
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        return (self.key,)
+
+
+class DP3EncoderConfig(_PointCloudBase):
+    """DP3-style point encoder: per-point MLP (64, 128, 256) + LayerNorm + ReLU, max-pool."""
+
+    type: Literal["dp3"] = "dp3"
+    widths: tuple[int, ...] = (64, 128, 256)
+
+
+class PointAttentionEncoderConfig(_PointCloudBase):
+    """Attention over embedded points with a CLS token (4 layers in X-IL)."""
+
+    type: Literal["point_attention"] = "point_attention"
+    n_layers: int = Field(4, ge=1)
+    n_heads: int = Field(4, ge=1)
+    width: int = Field(128, ge=8)
+
+
+EncoderConfig = Annotated[
+    StateEncoderConfig | ResNetEncoderConfig | DP3EncoderConfig | PointAttentionEncoderConfig,
+    Field(discriminator="type"),
+]
 
 # --------------------------------------------------------------------------- backbones
 
 
 class TransformerConfig(Strict):
-    """Self-attention mixer (the X-Layer) of an X-Block."""
+    """Self-attention mixer (the X-Layer) of an X-Block.
+
+    Size: ``4 * dim**2 + 4 * dim`` parameters at any head count; the reference the other
+    backbones are matched to (``backbones.match_parameters``).
+    """
 
     type: Literal["transformer"] = "transformer"
     n_heads: int = Field(4, gt=0)
@@ -84,9 +118,9 @@ class TransformerConfig(Strict):
 class MambaConfig(Strict):
     """Selective state-space mixer (Mamba-1), always causal: a scan runs left to right.
 
-    Size: about ``3 * expand * dim**2`` parameters (in/out projections); at the defaults that
-    is 1.8x the Transformer's ``4 * dim**2``. ``expand`` is the knob for matching parameter
-    counts (``backbones.match_parameters``).
+    Size: about ``3 * expand * dim**2`` parameters (in/out projections); at the defaults
+    1.6-1.8x the Transformer's (dim 512-128). ``expand`` is the knob for matching parameter
+    counts: ``expand`` 1.125-1.25 matches the Transformer (``backbones.match_parameters``).
     """
 
     type: Literal["mamba"] = "mamba"
@@ -101,8 +135,10 @@ class XLSTMConfig(Strict):
     (quadratic) form, exact for the fixed sequence length of a model.
 
     Size: about ``3 * proj_factor * dim**2`` parameters (up/down projections); at the defaults
-    1.6x the Transformer's ``4 * dim**2``. ``proj_factor`` is the knob for matching parameter
-    counts (``backbones.match_parameters``).
+    1.55-1.7x the Transformer's (dim 512-128). ``proj_factor`` is the knob for matching
+    parameter counts: about 1.25 matches the Transformer (``backbones.match_parameters``).
+    ``n_heads`` split the inner width; the inner width is rounded up to a multiple of
+    ``n_heads`` and ``qkv_blocksize``.
     """
 
     type: Literal["xlstm"] = "xlstm"
@@ -179,15 +215,25 @@ class BesoConfig(Strict):
 
 
 class DDPMConfig(Strict):
-    """DDPM, epsilon prediction. Trained on ``train_timesteps`` noise levels (not the reference
-    code's 4), sampled DDIM-style on any strided subset: the step count stays a choice."""
+    """DDPM. Trained on ``train_timesteps`` noise levels (not the reference code's 4),
+    sampled DDIM-style on any strided subset: the step count stays a choice."""
 
     type: Literal["ddpm"] = "ddpm"
+    # What the network predicts. "epsilon" (the reference code's) estimates the actions as
+    # (x - sqrt(1 - ab) eps) / sqrt(ab), which multiplies any numerical error by
+    # 1/sqrt(ab_T) (about 2000 at 100 cosine timesteps): torch and onnxruntime then differ by
+    # up to 1e-3 on the actions. "v" (v = sqrt(ab) eps - sqrt(1 - ab) a, Salimans & Ho) is
+    # the same model reparameterized and well conditioned at every t, so it is the default.
+    prediction: Literal["v", "epsilon"] = "v"
     train_timesteps: int = Field(100, ge=1)
     beta_schedule: Literal["cosine", "linear"] = "cosine"
     # 0: deterministic DDIM; 1: as much fresh noise per step as ancestral DDPM sampling.
     eta: float = Field(0.0, ge=0.0, le=1.0)
     default_steps: int = Field(4, ge=1)
+    # Clip each step's clean-action estimate to [-clip_sample, clip_sample] (normalized
+    # actions, as with min-max normalization; None: no clip). Near t = T the estimate
+    # divides by sqrt(alpha-bar) ~ 1e-3, so clipping keeps the first steps well-conditioned.
+    clip_sample: float | None = Field(1.0, gt=0)
 
     @model_validator(mode="after")
     def _check(self) -> DDPMConfig:
@@ -246,7 +292,8 @@ class PolicyConfig(Strict):
 
     @model_validator(mode="after")
     def _check(self) -> PolicyConfig:
-        heads = getattr(self.backbone, "n_heads", 1)
+        # Attention heads split dim; xLSTM's heads split its own inner width.
+        heads = self.backbone.n_heads if isinstance(self.backbone, TransformerConfig) else 1
         if self.dim % heads:
             raise ValueError(f"dim ({self.dim}) must be divisible by backbone.n_heads ({heads})")
         return self

@@ -1,15 +1,18 @@
 """Stateless sampling plans shared by every runtime (torch, onnxruntime) and every head.
 
 A head turns a step count into a :class:`SamplingPlan`: float64 coefficient arrays. One loop,
-:func:`run_plan`, executes any plan with ``+``, ``*``, the network call and a noise source:
+:func:`run_plan`, executes any plan with ``+``, ``*``, an optional clip, the network call and
+a noise source:
 
     x = init_scale * z_0
     for i in range(steps):
         pred = denoise(input_scale[i] * x, noise_level[i])
-        x = x_coef[i] * x + pred_coef[i] * pred + noise_coef[i] * z_{i+1}
+        x0 = clip(x0_from_x[i] * x + x0_from_pred[i] * pred)      # estimate of the actions
+        x = next_from_x[i] * x + next_from_x0[i] * x0 + noise_coef[i] * z_{i+1}
 
-Every deterministic sampler of the X-IL heads is linear in (x, prediction) per step, so the
-whole sampler is data. Plans hold no cursor, so two requests in flight never share state; the
+Every sampler of the X-IL heads (EDM/DDIM, DDIM/DDPM, Euler flow, BC) is linear in
+(x, prediction) per step once written through the clean-action estimate x0, so the whole
+sampler is data. Plans hold no cursor, so two requests in flight never share state; the
 noise comes from each request's own generator. This module imports no torch.
 """
 
@@ -47,12 +50,18 @@ class StepRange:
 
 @dataclass(frozen=True)
 class SamplingPlan:
+    """Every step: estimate the clean actions x0 linearly from (x, prediction), optionally
+    clip that estimate, then move x linearly between x and x0 (plus fresh noise)."""
+
     init_scale: float
-    input_scale: np.ndarray  # (S,)
+    input_scale: np.ndarray  # (S,) network input = input_scale * x
     noise_level: np.ndarray  # (S,) the scalar the network is conditioned on
-    x_coef: np.ndarray  # (S,)
-    pred_coef: np.ndarray  # (S,)
-    noise_coef: np.ndarray  # (S,) scale of fresh noise added after step i
+    x0_from_x: np.ndarray  # (S,) x0 = x0_from_x * x + x0_from_pred * pred
+    x0_from_pred: np.ndarray  # (S,)
+    next_from_x: np.ndarray  # (S,) x' = next_from_x * x + next_from_x0 * x0 + noise_coef * z
+    next_from_x0: np.ndarray  # (S,)
+    noise_coef: np.ndarray  # (S,)
+    clip: float | None = None  # x0 is clipped to [-clip, clip] (normalized actions)
 
     @property
     def steps(self) -> int:
@@ -94,14 +103,17 @@ def beso_plan(cfg: BesoConfig, steps: int) -> SamplingPlan:
     else:
         up, target = np.zeros_like(sigma), sigma_next
     c_skip, c_out, c_in = edm_preconditioning(sigma, cfg.sigma_data)
-    # x' = r x + (1 - r) D(x), r = target / sigma  (DDIM in sigma; Euler on the ODE)
+    # x0 = D(x) = c_skip x + c_out F;  x' = r x + (1 - r) x0, r = target / sigma
+    # (DDIM in sigma, which is Euler on the probability-flow ODE)
     ratio = target / sigma
     return SamplingPlan(
         init_scale=float(cfg.sigma_max),
         input_scale=c_in,
         noise_level=beso_noise_level(np.log(sigma)),
-        x_coef=ratio + (1 - ratio) * c_skip,
-        pred_coef=(1 - ratio) * c_out,
+        x0_from_x=c_skip,
+        x0_from_pred=c_out,
+        next_from_x=ratio,
+        next_from_x0=1 - ratio,
         noise_coef=up,
     )
 
@@ -114,10 +126,11 @@ def ddpm_alphas_cumprod(cfg: DDPMConfig) -> np.ndarray:
     n = cfg.train_timesteps
     if cfg.beta_schedule == "linear":
         betas = np.linspace(1e-4, 0.02, n) * (1000 / n)  # the DDPM paper's, rescaled to T
-    else:  # cosine (Nichol & Dhariwal), betas capped at 0.999
+    else:  # cosine (Nichol & Dhariwal)
         f = np.cos((np.arange(n + 1) / n + 0.008) / 1.008 * np.pi / 2) ** 2
-        betas = np.minimum(1 - f[1:] / f[:-1], 0.999)
-    return np.cumprod(1 - betas)
+        betas = 1 - f[1:] / f[:-1]
+    # Capped at 0.999 (as in improved DDPM): for small T the rescaled linear betas exceed 1.
+    return np.cumprod(1 - np.minimum(betas, 0.999))
 
 
 def ddpm_timesteps(cfg: DDPMConfig, steps: int) -> np.ndarray:
@@ -135,14 +148,22 @@ def ddpm_plan(cfg: DDPMConfig, steps: int) -> SamplingPlan:
     ab = abar[ts]
     ab_next = np.append(abar[ts[1:]], 1.0)  # after the last step: x0 itself
     sigma = cfg.eta * np.sqrt((1 - ab_next) / (1 - ab) * (1 - ab / ab_next))
-    ratio = np.sqrt(ab_next / ab)
+    # eps consistent with the (possibly clipped) x0: (x - sqrt(ab) x0) / sqrt(1 - ab)
+    to_eps = np.sqrt(np.maximum(1 - ab_next - sigma**2, 0.0)) / np.sqrt(1 - ab)
+    if cfg.prediction == "v":  # x0 = sqrt(ab) x - sqrt(1 - ab) v
+        x0_from_x, x0_from_pred = np.sqrt(ab), -np.sqrt(1 - ab)
+    else:  # x0 = (x - sqrt(1 - ab) eps) / sqrt(ab)
+        x0_from_x, x0_from_pred = 1 / np.sqrt(ab), -np.sqrt((1 - ab) / ab)
     return SamplingPlan(
         init_scale=1.0,
         input_scale=np.ones(steps),
         noise_level=ts / cfg.train_timesteps,
-        x_coef=ratio,
-        pred_coef=np.sqrt(np.maximum(1 - ab_next - sigma**2, 0.0)) - ratio * np.sqrt(1 - ab),
+        x0_from_x=x0_from_x,
+        x0_from_pred=x0_from_pred,
+        next_from_x=to_eps,
+        next_from_x0=np.sqrt(ab_next) - to_eps * np.sqrt(ab),
         noise_coef=sigma,
+        clip=cfg.clip_sample,
     )
 
 
@@ -150,22 +171,26 @@ def ddpm_plan(cfg: DDPMConfig, steps: int) -> SamplingPlan:
 
 
 def rf_plan(cfg: RFConfig, steps: int) -> SamplingPlan:
-    """Euler on dx/dt = v from t = 1 (noise) to 0 (actions): x' = x + (t' - t) v."""
+    """Euler on dx/dt = v from t = 1 (noise) to 0 (actions): x' = x + (t' - t) v, written
+    through x0 = x - t v as x' = (t'/t) x + (1 - t'/t) x0."""
     t = np.linspace(1.0, 0.0, steps + 1)
+    ratio = t[1:] / t[:-1]
     return SamplingPlan(
         init_scale=1.0,
         input_scale=np.ones(steps),
         noise_level=t[:-1],
-        x_coef=np.ones(steps),
-        pred_coef=t[1:] - t[:-1],
+        x0_from_x=np.ones(steps),
+        x0_from_pred=-t[:-1],
+        next_from_x=ratio,
+        next_from_x0=1 - ratio,
         noise_coef=np.zeros(steps),
     )
 
 
 def bc_plan(cfg: BCConfig, steps: int) -> SamplingPlan:
     """One network call on a zero input: the prediction is the action chunk."""
-    zero = np.zeros(1)
-    return SamplingPlan(0.0, zero, zero, zero, np.ones(1), zero)
+    zero, one = np.zeros(1), np.ones(1)
+    return SamplingPlan(0.0, zero, zero, zero, one, zero, one, zero)
 
 
 # --------------------------------------------------------------------------- dispatch
@@ -203,14 +228,28 @@ NoiseSource = Callable[[], np.ndarray]
 
 def run_plan(plan: SamplingPlan, denoise: Denoise, noise: NoiseSource, batch: int) -> np.ndarray:
     """Execute ``plan``; ``denoise(x_in (B,Ta,Da), level (B,)) -> (B,Ta,Da)``, ``noise() -> (B,Ta,Da)``."""
+    c = {name: getattr(plan, name).astype(np.float32) for name in _COEFFICIENTS}
     x = np.float32(plan.init_scale) * noise()
     for i in range(plan.steps):
         level = np.full((batch,), plan.noise_level[i], dtype=np.float32)
-        pred = denoise(np.float32(plan.input_scale[i]) * x, level)
-        x = np.float32(plan.x_coef[i]) * x + np.float32(plan.pred_coef[i]) * pred
+        pred = denoise(c["input_scale"][i] * x, level)
+        x0 = c["x0_from_x"][i] * x + c["x0_from_pred"][i] * pred
+        if plan.clip is not None:
+            x0 = np.clip(x0, -plan.clip, plan.clip)
+        x = c["next_from_x"][i] * x + c["next_from_x0"][i] * x0
         if plan.noise_coef[i] > 0:
-            x = x + np.float32(plan.noise_coef[i]) * noise()
+            x = x + c["noise_coef"][i] * noise()
     return x
+
+
+_COEFFICIENTS = (
+    "input_scale",
+    "x0_from_x",
+    "x0_from_pred",
+    "next_from_x",
+    "next_from_x0",
+    "noise_coef",
+)
 
 
 def request_noise(rngs: list[np.random.Generator], shape: tuple[int, int]) -> NoiseSource:

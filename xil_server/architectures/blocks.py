@@ -31,29 +31,55 @@ class AdaLNModulation(nn.Module):
 
 
 class XBlock(nn.Module):
+    """Mixer, then (with ``cross``) cross-attention to a memory, then the MLP.
+
+    The cross-attention sublayer is plain pre-norm, not AdaLN-modulated (as in PixArt): the
+    condition already steers the mixer and the MLP, and the memory carries its own content.
+    """
+
     def __init__(
-        self, dim: int, mixer: nn.Module, mlp_ratio: float, adaln: bool, dropout: float
+        self,
+        dim: int,
+        mixer: nn.Module,
+        mlp_ratio: float,
+        adaln: bool,
+        dropout: float,
+        cross: nn.Module | None = None,
     ) -> None:
         super().__init__()
         self.adaln = AdaLNModulation(dim, 6) if adaln else None
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=not adaln)
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=not adaln)
         self.mixer = mixer
+        self.cross = cross
+        self.norm_cross = nn.LayerNorm(dim) if cross is not None else None
         hidden = int(dim * mlp_ratio)
         self.mlp = nn.Sequential(
             nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, dim)
         )
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
-        """x (B, N, D), cond (B, D) or None without AdaLN -> (B, N, D)."""
+    def forward(
+        self, x: torch.Tensor, cond: torch.Tensor | None, memory: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """x (B, N, D), cond (B, D) or None without AdaLN, memory (B, M, D) with ``cross``
+        -> (B, N, D)."""
         if self.adaln is None:
             x = x + self.mixer(self.norm1(x))
+            x = self._cross(x, memory)
             return x + self.mlp(self.norm2(x))
         if cond is None:
             raise ValueError("an AdaLN X-Block needs a condition")
         shift1, scale1, gate1, shift2, scale2, gate2 = self.adaln(cond)
         x = x + gate1 * self.mixer(modulate(self.norm1(x), shift1, scale1))
+        x = self._cross(x, memory)
         return x + gate2 * self.mlp(modulate(self.norm2(x), shift2, scale2))
+
+    def _cross(self, x: torch.Tensor, memory: torch.Tensor | None) -> torch.Tensor:
+        if self.cross is None or self.norm_cross is None:
+            return x
+        if memory is None:
+            raise ValueError("a cross-attention X-Block needs a memory")
+        return x + self.cross(self.norm_cross(x), memory)
 
 
 class OutputLayer(nn.Module):

@@ -21,6 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from xil_server.config import MambaConfig
+from xil_server.layers import CausalDepthwiseConv1d
 
 
 def selective_scan(
@@ -46,8 +47,7 @@ class Mamba(nn.Module):
         self.d_state = cfg.d_state
         self.dt_rank = cfg.dt_rank or math.ceil(dim / 16)
         self.in_proj = nn.Linear(dim, 2 * inner, bias=False)
-        # Depthwise, padded on both sides; keeping the first N outputs makes it causal.
-        self.conv = nn.Conv1d(inner, inner, cfg.d_conv, groups=inner, padding=cfg.d_conv - 1)
+        self.conv = CausalDepthwiseConv1d(inner, cfg.d_conv)
         self.x_proj = nn.Linear(inner, self.dt_rank + 2 * cfg.d_state, bias=False)
         self.dt_proj = nn.Linear(self.dt_rank, inner)
         # S4D-real initialisation: A = -(1..S) per channel, stored as log so A stays negative.
@@ -68,9 +68,8 @@ class Mamba(nn.Module):
 
     def forward(self, u: torch.Tensor) -> torch.Tensor:
         """u (B, N, D) -> (B, N, D); output t depends on inputs 0..t only."""
-        n = u.shape[1]
         x, z = self.in_proj(u).chunk(2, dim=-1)  # 2 x (B, N, E)
-        x = F.silu(self.conv(x.transpose(1, 2))[..., :n].transpose(1, 2))
+        x = F.silu(self.conv(x))
         dt, b, c = self.x_proj(x).split([self.dt_rank, self.d_state, self.d_state], dim=-1)
         dt = F.softplus(self.dt_proj(dt))  # (B, N, E), positive
         y = selective_scan(x, dt, -torch.exp(self.a_log), b, c) + x * self.d_skip

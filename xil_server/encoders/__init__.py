@@ -6,7 +6,13 @@ sized without a dummy forward pass. Builders: ``(cfg, spec, dim, obs_history)``.
 
 from __future__ import annotations
 
-from xil_server.config import ResNetEncoderConfig, StateEncoderConfig
+from xil_server.config import (
+    DP3EncoderConfig,
+    PointAttentionEncoderConfig,
+    ResNetEncoderConfig,
+    StateEncoderConfig,
+)
+from xil_server.encoders.pointcloud import DP3Encoder, PointAttentionEncoder
 from xil_server.encoders.resnet import ResNetEncoder
 from xil_server.encoders.state import StateEncoder
 from xil_server.interfaces import ObservationEncoder
@@ -15,3 +21,5 @@ from xil_server.registry import Registry
 ENCODERS: Registry[ObservationEncoder] = Registry("encoder")
 ENCODERS.register(StateEncoderConfig, StateEncoder)
 ENCODERS.register(ResNetEncoderConfig, ResNetEncoder)
+ENCODERS.register(DP3EncoderConfig, DP3Encoder)
+ENCODERS.register(PointAttentionEncoderConfig, PointAttentionEncoder)

@@ -1,4 +1,4 @@
-"""DDPM training loss: epsilon prediction over all ``train_timesteps`` noise levels."""
+"""DDPM training loss over all ``train_timesteps`` noise levels (v or epsilon target)."""
 
 from __future__ import annotations
 
@@ -19,11 +19,15 @@ class DDPMHead(Head):
         self.register_buffer("alphas_cumprod", abar, persistent=False)
 
     def loss(self, denoise: Denoise, actions: torch.Tensor) -> torch.Tensor:
-        """actions (B, Ta, Da) -> MSE between the predicted and the true noise."""
+        """actions (B, Ta, Da) -> MSE against the true v (or noise, with epsilon)."""
         t = torch.randint(0, self.cfg.train_timesteps, (actions.shape[0],), device=actions.device)
         abar = self.alphas_cumprod[t][:, None, None]
         eps = torch.randn_like(actions)
         noisy = abar.sqrt() * actions + (1 - abar).sqrt() * eps
         # The network sees t / T, the same level the sampling plan feeds it.
         pred = denoise(noisy, t.float() / self.cfg.train_timesteps)
-        return torch.mean((pred - eps) ** 2)
+        if self.cfg.prediction == "v":
+            target = abar.sqrt() * eps - (1 - abar).sqrt() * actions
+        else:
+            target = eps
+        return torch.mean((pred - target) ** 2)
