@@ -10,8 +10,25 @@ from pathlib import Path
 
 
 def _demos(args: argparse.Namespace) -> int:
+    from clients.sim.env import EnvOptions
+    from clients.sim.pointcloud import PointCloudConfig
     from training.demos import record_demos
 
+    def _csv(text: str) -> tuple[str, ...]:
+        return tuple(part.strip() for part in text.split(",") if part.strip())
+
+    cloud = None
+    if args.pointcloud:
+        cloud = PointCloudConfig(
+            num_points=args.pointcloud,
+            cameras=_csv(args.pointcloud_cameras) or PointCloudConfig.cameras,
+            rgb=args.pointcloud_rgb,
+            sampling=args.pointcloud_sampling,
+            image_size=args.image_size,
+        )
+    options = EnvOptions.create(
+        _csv(args.cameras), image_size=args.image_size, depth=args.depth, pointcloud=cloud
+    )
     summary = record_demos(
         args.task,
         args.episodes,
@@ -19,6 +36,7 @@ def _demos(args: argparse.Namespace) -> int:
         seed_start=args.seed_start,
         max_steps=args.max_steps,
         progress=not args.quiet,
+        options=options,
     )
     print(
         f"xil demos: attempted {summary.attempted}, kept {summary.kept} successful episodes "
@@ -108,6 +126,9 @@ def _eval(args: argparse.Namespace) -> int:
         execute=args.execute,
         horizon=args.horizon,
         model=args.model_name,
+        workers=args.workers,
+        pointcloud_cameras=[c.strip() for c in args.pointcloud_cameras.split(",") if c.strip()]
+        or None,
     )
     report = evaluate(cfg, progress=not args.quiet)
     print_summary(report)
@@ -153,6 +174,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--seed-start", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=200)
+    p.add_argument(
+        "--cameras",
+        default="",
+        help="record <camera>_image for these cameras, e.g. agentview,robot0_eye_in_hand",
+    )
+    p.add_argument("--image-size", type=int, default=84, help="camera images are SIZE x SIZE")
+    p.add_argument("--depth", action="store_true", help="also <camera>_depth, in metres")
+    p.add_argument(
+        "--pointcloud", type=int, default=0, metavar="N", help="also a point cloud of N points"
+    )
+    p.add_argument(
+        "--pointcloud-cameras",
+        default="",
+        help="depth cameras of the point cloud (default agentview,sideview)",
+    )
+    p.add_argument("--pointcloud-rgb", action="store_true", help="(N, 6): xyz + rgb in [0, 1]")
+    p.add_argument("--pointcloud-sampling", choices=("random", "fps"), default="random")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_demos)
 
@@ -218,6 +256,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=int, default=200)
     p.add_argument("--model-name", default="", help="model to ask the server for")
     p.add_argument("--report", type=Path, default=None, help="write the JSON report here")
+    p.add_argument(
+        "--workers", type=int, default=1, help="episodes in parallel processes (default 1)"
+    )
+    p.add_argument(
+        "--pointcloud-cameras",
+        default="",
+        help="depth cameras of a model's point cloud (default agentview,sideview)",
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_eval)
 

@@ -4,20 +4,31 @@ Per episode: reset the environment with the episode's seed, then repeatedly send
 observation, execute ``execute`` actions of the returned chunk (default: all of it, as X-IL
 does), and stop at success or at the horizon. The report holds the success rate with a 95 %
 Wilson interval, episode lengths and the client-measured round-trip latency of every request.
+
+The environment observes exactly what the served model declares (``GetPolicyInfo``): its
+low-dim keys, the cameras of its ``<camera>_image`` / ``<camera>_depth`` keys at their sizes,
+a ``pointcloud`` of its N points (``clients.sim.env.env_options_for``). With ``workers`` > 1
+the episodes run in that many processes, each with its own environment, client and streams;
+the per-episode results are merged into one report, ordered by seed as with one worker.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import multiprocessing
 import sys
 import time
-from dataclasses import asdict, dataclass
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, replace
+from multiprocessing.util import Finalize
 from typing import Any
 
 import numpy as np
 
 from clients.client import PolicyClient
-from clients.sim.env import is_success, make_env, reset
+from clients.sim.env import EnvOptions, env_options_for, is_success, make_env, reset
+from clients.sim.pointcloud import PointCloudConfig
 
 
 @dataclass
@@ -30,6 +41,10 @@ class EvalConfig:
     execute: int | None = None  # actions executed per chunk; None = the whole chunk
     horizon: int = 200
     model: str = ""
+    workers: int = 1  # episodes in parallel processes
+    # Depth cameras of a point cloud the model declares; None: the server's metadata
+    # "pointcloud" (a PointCloudConfig as JSON) if it has one, else PointCloudConfig's default.
+    pointcloud_cameras: list[str] | None = None
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -62,6 +77,58 @@ def run_episode(client: PolicyClient, env: Any, seed: int, cfg: EvalConfig) -> d
     return {"seed": seed, "success": success, "length": steps, "latencies_ms": latencies}
 
 
+def env_options(info: Any, cfg: EvalConfig) -> EnvOptions:
+    """The environment options for the model described by ``info`` (a PolicyInfo)."""
+    base: PointCloudConfig | None = None
+    raw = info.metadata.get("pointcloud", "")
+    if raw:
+        base = PointCloudConfig.from_dict(json.loads(raw))
+    if cfg.pointcloud_cameras:
+        base = replace(base or PointCloudConfig(), cameras=tuple(cfg.pointcloud_cameras))
+    return env_options_for(list(info.observations), cfg.task, pointcloud=base)
+
+
+# One environment and one client per worker process, made by _init_worker.
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(cfg: EvalConfig, options: EnvOptions) -> None:
+    client = PolicyClient(cfg.server, model=cfg.model)
+    client.wait_ready()
+    env = make_env(cfg.task, horizon=cfg.horizon, options=options)
+    _WORKER.update(client=client, env=env, cfg=cfg)
+
+    def close() -> None:
+        env.close()
+        client.close()
+
+    Finalize(None, close, exitpriority=10)  # runs when the pool's worker exits
+
+
+def _worker_episode(seed: int) -> dict[str, Any]:
+    return run_episode(_WORKER["client"], _WORKER["env"], seed, _WORKER["cfg"])
+
+
+def _run_parallel(
+    cfg: EvalConfig, options: EnvOptions, seeds: list[int], progress: bool
+) -> list[dict[str, Any]]:
+    # spawn, not fork: neither a gRPC channel nor a GL context survives a fork.
+    ctx = multiprocessing.get_context("spawn")
+    episodes: list[dict[str, Any]] = []
+    with ProcessPoolExecutor(
+        max_workers=min(cfg.workers, len(seeds)),
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(cfg, options),
+    ) as pool:
+        futures = [pool.submit(_worker_episode, seed) for seed in seeds]
+        for future in as_completed(futures):
+            episodes.append(future.result())
+            if progress:
+                _progress(len(episodes), len(seeds), sum(e["success"] for e in episodes))
+    return sorted(episodes, key=lambda e: seeds.index(e["seed"]))
+
+
 def _percentiles(values: list[float]) -> dict[str, float]:
     if not values:
         return {"p50": math.nan, "p95": math.nan, "p99": math.nan, "mean": math.nan}
@@ -87,13 +154,20 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
             raise ValueError(
                 f"the served model was trained on {info.metadata['task']!r}, not {cfg.task!r}"
             )
-        env = make_env(cfg.task, horizon=cfg.horizon)
-        episodes = []
-        for i in range(cfg.episodes):
-            episodes.append(run_episode(client, env, cfg.seed_start + i, cfg))
-            if progress:
-                _progress(i + 1, cfg.episodes, sum(e["success"] for e in episodes))
-        env.close()
+        options = env_options(info, cfg)
+        seeds = [cfg.seed_start + i for i in range(cfg.episodes)]
+        if cfg.workers > 1 and len(seeds) > 1:
+            episodes = _run_parallel(cfg, options, seeds, progress)
+        else:
+            env = make_env(cfg.task, horizon=cfg.horizon, options=options)
+            episodes = []
+            try:
+                for i, seed in enumerate(seeds):
+                    episodes.append(run_episode(client, env, seed, cfg))
+                    if progress:
+                        _progress(i + 1, cfg.episodes, sum(e["success"] for e in episodes))
+            finally:
+                env.close()
     successes = sum(e["success"] for e in episodes)
     latencies = [lat for e in episodes for lat in e["latencies_ms"]]
     low, high = wilson_interval(successes, len(episodes))
@@ -116,6 +190,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
             "runtime": info.runtime,
             **dict(info.components),
         },
+        "observations": options.to_dict(),
         "config": asdict(cfg),
         "seconds": time.perf_counter() - start,
         "per_episode": [{k: v for k, v in e.items() if k != "latencies_ms"} for e in episodes],
