@@ -421,3 +421,41 @@ def test_cli_bad_override(
     for fragment in fragments:
         assert fragment in result.stderr, result.stderr
     assert not (out / "model").exists()
+
+
+def test_recording_settings_reach_the_served_policy_info(demos: Path, tmp_path: Path) -> None:
+    """A point-cloud recipe recorded with the demos travels: dataset -> checkpoint provenance
+    -> GetPolicyInfo metadata, so `xil eval` rebuilds the same clouds."""
+    import shutil
+
+    from xil_server.runtime.engine import load_engine
+    from xil_server.serving.config import ServerConfig
+    from xil_server.serving.service import PolicyServer
+
+    data = tmp_path / "demos.hdf5"
+    shutil.copy(demos, data)
+    recipe = {"cameras": ["agentview", "sideview"], "n_points": 256, "rgb": False}
+    with h5py.File(data, "a") as f:
+        f["data"].attrs["pointcloud"] = json.dumps(recipe)
+    keys = ("robot0_eef_pos",)
+    assert DemoDataset.load(data, keys, 1, 4).settings["pointcloud"] == recipe
+    cfg = TrainConfig.model_validate(
+        {
+            "data": str(data),
+            "steps": 1,
+            "batch_size": 4,
+            "policy": {
+                "dim": 16,
+                "chunk": 4,
+                "encoders": [{"type": "state", "keys": list(keys), "hidden_dim": 16}],
+                "backbone": {"type": "transformer", "n_heads": 2},
+                "architecture": {"type": "decoder_only", "n_layers": 1},
+            },
+        }
+    )
+    model = Trainer(cfg, tmp_path / "run").fit(progress=False)
+    server = PolicyServer({"m": load_engine(model)}, ServerConfig(port=0))
+    try:
+        assert json.loads(server.models["m"].info.metadata["pointcloud"]) == recipe
+    finally:
+        server.close()

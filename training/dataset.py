@@ -9,9 +9,11 @@ with precomputed index arrays.
 
 from __future__ import annotations
 
+import json
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
@@ -22,6 +24,9 @@ from xil_server.normalization import Normalizer
 
 class DatasetError(ValueError):
     pass
+
+
+SETTINGS_ATTRS = ("cameras", "image_size", "depth", "pointcloud")
 
 
 def _demo_names(data: h5py.Group, file: Path) -> list[str]:
@@ -38,6 +43,9 @@ class DemoDataset:
     obs_index: np.ndarray  # (N_samples, T) frame indices of each sample's window
     action_index: np.ndarray  # (N_samples, Ta)
     n_demos: int
+    # How the recorder made the observations (cameras, image size, depth, point cloud), from
+    # the file's `data` attributes; evaluation must rebuild them the same way.
+    settings: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
     def load(cls, path: Path, keys: tuple[str, ...], obs_history: int, chunk: int) -> DemoDataset:
@@ -51,6 +59,11 @@ class DemoDataset:
             if "data" not in f:
                 raise DatasetError(f"{file}: no 'data' group (robomimic/LIBERO schema expected)")
             names = _demo_names(f["data"], file)
+            settings = {
+                key: json.loads(f["data"].attrs[key])
+                for key in SETTINGS_ATTRS
+                if key in f["data"].attrs
+            }
             for name in names:
                 demo = f["data"][name]
                 act = np.asarray(demo["actions"], dtype=np.float32)
@@ -78,6 +91,7 @@ class DemoDataset:
             obs_index=np.concatenate(obs_index),
             action_index=np.concatenate(action_index),
             n_demos=len(names),
+            settings=settings,
         )
 
     def __len__(self) -> int:
@@ -109,6 +123,7 @@ class DemoDataset:
             obs_index=self.obs_index,
             action_index=self.action_index,
             n_demos=self.n_demos,
+            settings=self.settings,
         )
 
     def batch(self, rows: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:

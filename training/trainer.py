@@ -133,6 +133,7 @@ class Trainer:
             "seed": cfg.seed,
             "git_commit": git_commit(),
             "parameters": self.policy.num_parameters(),
+            "observation_settings": raw.settings,
         }
 
     # ------------------------------------------------------------------ loop

@@ -54,6 +54,9 @@ class ModelHandle:
         for key in ("command", "data", "git_commit"):
             if key in meta.provenance:
                 metadata[f"provenance.{key}"] = str(meta.provenance[key])
+        pointcloud = meta.provenance.get("observation_settings", {}).get("pointcloud")
+        if pointcloud:  # how the training point clouds were made: clients rebuild them so
+            metadata["pointcloud"] = json.dumps(pointcloud)
         if meta.evaluation:
             metadata.update({f"evaluation.{k}": json.dumps(v) for k, v in meta.evaluation.items()})
         return pb.PolicyInfo(
