@@ -139,6 +139,29 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    from training.sweep import Axis, SweepConfig, run_sweep
+    from xil_server.checkpoint import read_json
+
+    overrides = list(args.set) + ([f"data={args.data}"] if args.data else [])
+    cfg = SweepConfig(
+        base=read_json(args.config),
+        axes=[Axis.parse(a) for a in args.grid],
+        out=args.out,
+        overrides=overrides,
+        episodes=args.episodes,
+        seed_start=args.seed_start,
+        denoising_steps=args.denoising_steps,
+        workers=args.workers,
+        horizon=args.horizon,
+        command=" ".join(["xil", *sys.argv[1:]]),
+    )
+    run_sweep(cfg, progress=not args.quiet)
+    print((args.out / "results.md").read_text())
+    print(f"xil sweep: table -> {args.out / 'results.md'} and {args.out / 'results.json'}")
+    return 0
+
+
 def _export(args: argparse.Namespace) -> int:
     from xil_server.export.onnx import export_model
 
@@ -266,6 +289,32 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_eval)
+
+    p = sub.add_parser("sweep", help="train and evaluate a grid over the axes; write a table")
+    p.add_argument("--config", type=Path, required=True, help="base training config (JSON)")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument(
+        "--grid",
+        action="append",
+        required=True,
+        metavar="AXIS=V1,V2",
+        help="e.g. --grid backbone=transformer,mamba,xlstm --grid head=bc,ddpm,beso,rf",
+    )
+    p.add_argument("--data", help="override the config's data file")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="applied to every cell, e.g. --set steps=2000",
+    )
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed-start", type=int, default=100_000)
+    p.add_argument("--denoising-steps", type=int, default=None)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--horizon", type=int, default=200)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_sweep)
 
     p = sub.add_parser("export", help="export a checkpoint to ONNX (served without torch)")
     p.add_argument("--model", type=Path, required=True, help="checkpoint directory")

@@ -1,0 +1,181 @@
+"""Train a grid over the X-IL axes on one dataset, evaluate every cell in the simulator, and
+write one comparison table (markdown and JSON), like the paper's Table 1.
+
+An axis is ``NAME=V1,V2,...``. The names ``encoder``, ``backbone``, ``architecture`` and
+``head`` set that axis' member by its ``type`` (``backbone=transformer,mamba`` replaces
+``policy.backbone`` with ``{"type": "mamba"}``, so member-specific fields take their
+defaults); any other name is a dotted config field whose values are JSON
+(``policy.dim=64,128``). Finished cells are skipped when the sweep is run again, so an
+interrupted sweep continues where it stopped.
+
+Output directory::
+
+    <cell>/                 the training run (train_config.json, metrics.jsonl, model/)
+    <cell>/eval.json        the evaluation report
+    results.json            every cell: axes, success rate and CI, lengths, timings
+    results.md              the table (rows: first axis, columns: second axis)
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from clients.sim.evaluate import EvalConfig, evaluate
+from training.config import TrainConfig, load_train_config, parse_value
+from training.trainer import Trainer
+from xil_server.config import set_override
+from xil_server.runtime.engine import load_engine
+from xil_server.serving.config import ServerConfig
+from xil_server.serving.service import PolicyServer
+
+MEMBER_AXES = {
+    "backbone": "policy.backbone",
+    "architecture": "policy.architecture",
+    "head": "policy.head",
+}
+
+
+@dataclass
+class Axis:
+    name: str
+    values: list[Any]
+
+    @classmethod
+    def parse(cls, text: str) -> Axis:
+        name, sep, values = text.partition("=")
+        if not sep or not values:
+            raise ValueError(f"axis {text!r} is not NAME=V1,V2,...")
+        return cls(name, [parse_value(v) for v in values.split(",")])
+
+    def overrides(self, value: Any) -> dict[str, Any]:
+        if self.name in MEMBER_AXES:
+            return {MEMBER_AXES[self.name]: {"type": value}}
+        if self.name == "encoder":  # one-encoder configs: keep its keys, swap its type
+            return {"policy.encoders.0.type": value}
+        return {self.name: value}
+
+
+@dataclass
+class SweepConfig:
+    base: dict[str, Any]  # the training config file's content
+    axes: list[Axis]
+    out: Path
+    overrides: list[str] = field(default_factory=list)  # applied to every cell
+    episodes: int = 50
+    seed_start: int = 100_000
+    denoising_steps: int | None = None
+    workers: int = 1
+    horizon: int = 200
+    command: str = ""
+
+
+def cell_name(axes: list[Axis], values: tuple[Any, ...]) -> str:
+    return "__".join(f"{a.name.split('.')[-1]}-{v}" for a, v in zip(axes, values, strict=True))
+
+
+def cell_config(cfg: SweepConfig, values: tuple[Any, ...]) -> TrainConfig:
+    raw = copy.deepcopy(cfg.base)
+    for axis, value in zip(cfg.axes, values, strict=True):
+        for key, v in axis.overrides(value).items():
+            set_override(raw, key, v)
+    train = load_train_config(raw, cfg.overrides)
+    return train.model_copy(update={"name": cell_name(cfg.axes, values)})
+
+
+def run_cell(cfg: SweepConfig, values: tuple[Any, ...], progress: bool) -> dict[str, Any]:
+    name = cell_name(cfg.axes, values)
+    run = cfg.out / name
+    report_file = run / "eval.json"
+    if report_file.is_file():  # done in an earlier run of the sweep
+        return json.loads(report_file.read_text())["sweep"]
+    train_cfg = cell_config(cfg, values)
+    start = time.perf_counter()
+    trainer = Trainer(train_cfg, run, command=cfg.command)
+    model = trainer.fit(progress=progress)
+    train_s = time.perf_counter() - start
+    server = PolicyServer({name: load_engine(model)}, ServerConfig(port=0)).start()
+    try:
+        report = evaluate(
+            EvalConfig(
+                server=server.target,
+                task=train_cfg.task or "Lift",
+                episodes=cfg.episodes,
+                seed_start=cfg.seed_start,
+                denoising_steps=cfg.denoising_steps,
+                horizon=cfg.horizon,
+                workers=cfg.workers,
+            ),
+            progress=progress,
+        )
+    finally:
+        server.stop()
+    report["sweep"] = {
+        "cell": name,
+        "axes": {a.name: v for a, v in zip(cfg.axes, values, strict=True)},
+        "success_rate": report["success_rate"],
+        "success_ci95": report["success_ci95"],
+        "successes": report["successes"],
+        "episodes": report["episodes"],
+        "mean_episode_length": report["mean_episode_length"],
+        "latency_p50_ms": report["latency_ms"]["p50"],
+        "parameters": trainer.policy.num_parameters(),
+        "train_steps": train_cfg.steps,
+        "train_s": round(train_s, 1),
+    }
+    report_file.write_text(json.dumps(report, indent=2) + "\n")
+    return report["sweep"]
+
+
+def markdown(cfg: SweepConfig, cells: list[dict[str, Any]]) -> str:
+    def fmt(c: dict[str, Any]) -> str:
+        lo, hi = c["success_ci95"]
+        return f"{100 * c['success_rate']:.0f} % ({100 * lo:.0f}-{100 * hi:.0f})"
+
+    lines = [f"Success over {cfg.episodes} seeds from {cfg.seed_start} (95 % Wilson CI).", ""]
+    if len(cfg.axes) == 2:
+        rows, cols = cfg.axes
+        lines.append(
+            f"| {rows.name} \\\\ {cols.name} | " + " | ".join(map(str, cols.values)) + " |"
+        )
+        lines.append("|---" * (len(cols.values) + 1) + "|")
+        by = {tuple(c["axes"].values()): c for c in cells}
+        for r in rows.values:
+            lines.append(f"| {r} | " + " | ".join(fmt(by[(r, c)]) for c in cols.values) + " |")
+    else:
+        names = [a.name for a in cfg.axes]
+        lines.append("| " + " | ".join(names) + " | success |")
+        lines.append("|---" * (len(names) + 1) + "|")
+        for c in cells:
+            lines.append("| " + " | ".join(str(c["axes"][n]) for n in names) + f" | {fmt(c)} |")
+    lines += ["", "| cell | parameters | train steps | train time | mean length | p50 latency |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for c in cells:
+        lines.append(
+            f"| {c['cell']} | {c['parameters']:,} | {c['train_steps']} | {c['train_s']:.0f} s "
+            f"| {c['mean_episode_length']:.1f} | {c['latency_p50_ms']:.1f} ms |"
+        )
+    lines += ["", f"Command: `{cfg.command}`", ""]
+    return "\n".join(lines)
+
+
+def run_sweep(cfg: SweepConfig, progress: bool = True) -> list[dict[str, Any]]:
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    grid = list(itertools.product(*(a.values for a in cfg.axes)))
+    for values in grid:  # validate every cell before spending time on any
+        cell_config(cfg, values)
+    cells = []
+    for i, values in enumerate(grid):
+        if progress:
+            print(f"sweep: cell {i + 1}/{len(grid)}: {cell_name(cfg.axes, values)}", flush=True)
+        cells.append(run_cell(cfg, values, progress))
+    (cfg.out / "results.json").write_text(
+        json.dumps({"command": cfg.command, "cells": cells}, indent=2) + "\n"
+    )
+    (cfg.out / "results.md").write_text(markdown(cfg, cells))
+    return cells
