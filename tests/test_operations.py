@@ -73,7 +73,9 @@ def test_sigterm_drains_without_losing_an_in_flight_request(
     slow_model: Path, tmp_path: Path
 ) -> None:
     # Generous limits: on a busy machine the slow request takes longer, never too little.
-    proc, target = start(["--model", str(slow_model), "--port", "0", "--drain-s", "120"], tmp_path)
+    metrics_port = free_port()
+    args = ["--model", str(slow_model), "--port", "0", "--drain-s", "120"]
+    proc, target = start([*args, "--metrics-port", str(metrics_port)], tmp_path)
     result: dict[str, object] = {}
     sending = threading.Event()
 
@@ -86,9 +88,11 @@ def test_sigterm_drains_without_losing_an_in_flight_request(
     thread = threading.Thread(target=slow_request)
     thread.start()
     assert sending.wait(timeout=60)
-    time.sleep(0.3)  # the request is being denoised (it takes over a second)
+    # The model's worker has started the slow request (the warm-up was the first batch).
+    queue_count = 'xil_request_phase_seconds_count{model="slow",phase="queue"}'
+    wait_for(lambda: metric(scrape(metrics_port), queue_count) >= 2, timeout_s=60)
     proc.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + 5
+    deadline = time.monotonic() + 60  # generous: a loaded machine delays, never breaks it
     while health_status(target) != health_pb2.HealthCheckResponse.NOT_SERVING:
         assert time.monotonic() < deadline, "health never turned NOT_SERVING"
         time.sleep(0.02)

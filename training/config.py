@@ -6,7 +6,7 @@ from typing import Any
 
 from pydantic import Field
 
-from xil_server.config import PolicyConfig, Strict, set_override
+from xil_server.config import PolicyConfig, Strict, parse_overrides, set_override
 
 
 class TrainConfig(Strict):
@@ -30,20 +30,7 @@ class TrainConfig(Strict):
     threads: int | None = Field(None, ge=1)
 
 
-def parse_value(text: str) -> Any:
-    """CLI override values are JSON when they parse as JSON, else strings."""
-    import json
-
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
 def load_train_config(raw: dict[str, Any], overrides: list[str]) -> TrainConfig:
-    for item in overrides:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"override {item!r} is not KEY=VALUE")
-        set_override(raw, key, parse_value(value))
+    for key, value in parse_overrides(overrides).items():
+        set_override(raw, key, value)
     return TrainConfig.model_validate(raw)

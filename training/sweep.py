@@ -27,9 +27,9 @@ from pathlib import Path
 from typing import Any
 
 from clients.sim.evaluate import EvalConfig, evaluate
-from training.config import TrainConfig, load_train_config, parse_value
+from training.config import TrainConfig, load_train_config
 from training.trainer import Trainer
-from xil_server.config import set_override
+from xil_server.config import parse_value, set_override
 from xil_server.runtime.engine import load_engine
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.service import PolicyServer

@@ -99,17 +99,13 @@ SERVE_FLAGS = {
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from training.config import parse_value
+    from xil_server.config import parse_overrides
     from xil_server.serving.config import load_server_config
     from xil_server.serving.server import serve
 
     overrides = {field: getattr(args, flag) for flag, field in SERVE_FLAGS.items()}
     overrides = {k: str(v) if isinstance(v, Path) else v for k, v in overrides.items()}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set {item!r} is not KEY=VALUE")
-        overrides[key] = parse_value(value)
+    overrides.update(parse_overrides(args.set))
     serve(load_server_config(args.config, overrides), ready_file=args.ready_file)
     return 0
 
@@ -186,6 +182,11 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_set(p: argparse.ArgumentParser, help: str) -> None:
+    """``--set KEY=VALUE`` (repeatable): a dotted config field, the value parsed as JSON."""
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=help)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="xil", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true")
@@ -221,13 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, required=True, help="JSON training config")
     p.add_argument("--out", type=Path, required=True, help="run directory")
     p.add_argument("--data", help="override the config's data file")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field, e.g. --set steps=500 --set policy.dim=64",
-    )
+    add_set(p, "override a config field, e.g. --set steps=500 --set policy.dim=64")
     p.add_argument(
         "--resume", help="a checkpoint directory, or a run directory (latest checkpoint)"
     )
@@ -255,13 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tls-key", type=Path, help="PEM private key")
     p.add_argument("--tls-client-ca", type=Path, help="PEM CA: require client certs (mTLS)")
     p.add_argument("--drain-s", type=float, help="grace for in-flight work on SIGTERM")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="any other config field, e.g. --set sessions.max_sessions=8",
-    )
+    add_set(p, "any other config field, e.g. --set sessions.max_sessions=8")
     p.add_argument(
         "--ready-file", type=Path, default=None, help="write the bound port here once serving"
     )
@@ -301,13 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="e.g. --grid backbone=transformer,mamba,xlstm --grid head=bc,ddpm,beso,rf",
     )
     p.add_argument("--data", help="override the config's data file")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="applied to every cell, e.g. --set steps=2000",
-    )
+    add_set(p, "applied to every cell, e.g. --set steps=2000")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed-start", type=int, default=100_000)
     p.add_argument("--denoising-steps", type=int, default=None)

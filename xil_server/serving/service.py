@@ -378,8 +378,12 @@ class PolicyServer:
         along, so a load balancer sees NOT_SERVING. Returns whether everything finished."""
         self.servicer.draining.set()
         self.health.enter_graceful_shutdown()  # every service reports NOT_SERVING
-        finished = self.servicer.wait_idle(self.config.drain_s if grace_s is None else grace_s)
-        self.server.stop(0).wait()
+        grace = self.config.drain_s if grace_s is None else grace_s
+        start = time.monotonic()
+        finished = self.servicer.wait_idle(grace)
+        # Handlers have returned, but gRPC may still be sending their responses: stopping
+        # with a grace lets those RPCs complete (new ones are refused) instead of cancelling.
+        self.server.stop(max(1.0, grace - (time.monotonic() - start))).wait()
         self.close()
         return finished
 
