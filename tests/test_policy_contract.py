@@ -103,15 +103,22 @@ def test_encoder_training_steps_reduce_loss(encoder: str) -> None:
     policy = Policy(cfg, VISION_SPEC)
     obs = torch_obs(VISION_SPEC, (8, cfg.obs_history))
     actions = torch.rand(8, cfg.chunk, 7) * 2 - 1
+    assert_training_reduces_loss(policy, obs, actions, steps=30, probes=4)
+
+
+def assert_training_reduces_loss(
+    policy: Policy, obs: dict[str, torch.Tensor], actions: torch.Tensor, steps: int, probes: int
+) -> None:
+    """A few AdamW steps on one fixed batch cut the loss by at least 20 %."""
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
 
     def mean_loss() -> float:
-        torch.manual_seed(123)
+        torch.manual_seed(123)  # the same noise draws before and after training
         with torch.no_grad():
-            return float(np.mean([policy.loss(obs, actions).item() for _ in range(4)]))
+            return float(np.mean([policy.loss(obs, actions).item() for _ in range(probes)]))
 
     before = mean_loss()
-    for _ in range(30):
+    for _ in range(steps):
         loss = policy.loss(obs, actions)
         opt.zero_grad()
         loss.backward()
@@ -150,20 +157,7 @@ def test_training_steps_reduce_loss(backbone: str, architecture: str, head: str)
     actions = torch.from_numpy(
         np.random.default_rng(0).uniform(-1, 1, (32, cfg.chunk, SPEC.action_dim)).astype(np.float32)
     )
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
-
-    def mean_loss() -> float:
-        torch.manual_seed(123)  # the same noise draws before and after training
-        with torch.no_grad():
-            return float(np.mean([policy.loss(obs, actions).item() for _ in range(8)]))
-
-    before = mean_loss()
-    for _ in range(60):
-        loss = policy.loss(obs, actions)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    assert mean_loss() < 0.8 * before
+    assert_training_reduces_loss(policy, obs, actions, steps=60, probes=8)
 
 
 @pytest.mark.parametrize(("backbone", "architecture", "head"), COMBOS)
