@@ -38,6 +38,7 @@ bench: install
 	$(PY) -m benchmarks.runtimes
 	$(PY) -m benchmarks.batching
 	$(PY) -m benchmarks.load
+	$(PY) -m benchmarks.steps
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

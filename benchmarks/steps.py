@@ -1,0 +1,130 @@
+"""Latency against the number of denoising steps, like the paper's inference-time figure.
+
+For DDPM, BESO and RF heads, each with a decoder-only and an encoder-decoder model (random
+weights, the shipped model's sizes: state observations, dim 128, 4 layers, chunk 10), measures
+whole-prediction p50 latency at 1, 4, 8, 12 and 16 steps, fits the marginal cost of one more
+step (least-squares slope), and divides it by the p50 of one denoiser forward measured in the
+same run. A ratio near 1 means a step costs one network call and nothing else (goal: at most
+1.1); the encoder runs once per request, so it only shifts the intercept.
+
+    python -m benchmarks.steps [--runs 30] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import numpy as np
+
+from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, load_checkpoint, save_checkpoint
+from xil_server.config import ObservationSpec, PolicyConfig, PolicySpec
+from xil_server.normalization import Normalizer
+from xil_server.runtime.engine import PolicyEngine, example_observations, load_engine
+from xil_server.samplers import make_plan
+
+STEPS = (1, 4, 8, 12, 16)
+STATE = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "cube_pos": 3}
+HEADS = {"ddpm": {"type": "ddpm"}, "beso": {"type": "beso"}, "rf": {"type": "rf"}}
+ARCHITECTURES = {
+    "decoder_only": {"type": "decoder_only", "n_layers": 4},
+    "encoder_decoder": {"type": "encoder_decoder", "n_encoder_layers": 2, "n_decoder_layers": 4},
+}
+
+
+def build(out: Path, head: Mapping[str, object], architecture: Mapping[str, object]) -> Path:
+    import torch
+
+    from xil_server.policy import Policy
+
+    spec = PolicySpec(
+        observations=tuple(ObservationSpec(name=k, shape=(d,)) for k, d in STATE.items()),
+        action_dim=7,
+    )
+    config = PolicyConfig.model_validate(
+        {
+            "dim": 128,
+            "encoders": [{"type": "state", "keys": list(STATE)}],
+            "architecture": architecture,
+            "head": head,
+        }
+    )
+    torch.manual_seed(0)
+    policy = Policy(config, spec)
+    rng = np.random.default_rng(0)
+    stats = {k: rng.normal(size=(64, d)).astype(np.float32) for k, d in STATE.items()}
+    normalizer = Normalizer.fit(stats, rng.uniform(-1, 1, (64, 7)), config.normalization)
+    meta = CheckpointMeta(format_version=FORMAT_VERSION, name=out.name, policy=config, spec=spec)
+    return save_checkpoint(
+        out, meta, {k: v.numpy() for k, v in policy.state_dict().items()}, normalizer
+    )
+
+
+def p50(fn: Callable[[], object], runs: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return float(np.median(times))
+
+
+def measure(engine: PolicyEngine, runs: int) -> tuple[list[float], float]:
+    obs = example_observations(engine.meta, engine.normalizer, 1)
+
+    def predict(steps: int) -> Callable[[], object]:
+        return lambda: engine.predict(obs, steps, [np.random.default_rng(0)])
+
+    latencies = [p50(predict(n), runs) for n in STEPS]
+    # One denoiser forward, as the sampling loop calls it: context precomputed.
+    context = engine.runtime.encode(engine.normalizer.normalize_observations(obs))
+    plan = make_plan(engine.config.head, 4)
+    x = np.random.default_rng(0).standard_normal((1, engine.config.chunk, 7)).astype(np.float32)
+    level = np.full((1,), plan.noise_level[0], dtype=np.float32)
+    forward = p50(lambda: engine.runtime.denoise(context, x, level), runs * 4)
+    return latencies, forward
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--runs", type=int, default=30, help="timed predictions per point")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+
+    result: dict[str, object] = {
+        "benchmark": "steps",
+        "threads": args.threads,
+        "steps": list(STEPS),
+    }
+    header = "".join(f"{n:>8}" for n in STEPS)
+    print(f"{'model':<22}{header}   ms/step  forward   ratio")
+    worst = 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        for arch_name, arch in ARCHITECTURES.items():
+            for head_name, head in HEADS.items():
+                label = f"{head_name}_{arch_name}"
+                path = build(Path(tmp) / label, head, arch)
+                load_checkpoint(path)  # strict: the benchmark models are valid checkpoints
+                engine = load_engine(path, threads=args.threads)
+                latencies, forward = measure(engine, args.runs)
+                slope = float(np.polyfit(STEPS, latencies, 1)[0])
+                ratio = slope / forward
+                worst = max(worst, ratio)
+                result[f"{label}_p50_ms"] = [round(v, 3) for v in latencies]
+                result[f"{label}_ms_per_step"] = round(slope, 3)
+                result[f"{label}_forward_ms"] = round(forward, 3)
+                result[f"{label}_step_over_forward_ratio"] = round(ratio, 3)
+                row = "".join(f"{v:8.2f}" for v in latencies)
+                print(f"{label:<22}{row}  {slope:8.2f} {forward:8.2f} {ratio:7.3f}")
+    result["max_step_over_forward_ratio"] = round(worst, 3)
+    print(f"marginal step cost / one denoiser forward: at most {worst:.3f}")
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
