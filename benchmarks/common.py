@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import subprocess
-import sys
-import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -13,20 +10,12 @@ import numpy as np
 from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, save_checkpoint
 from xil_server.config import ObservationSpec, PolicyConfig, PolicySpec
 from xil_server.normalization import Normalizer
+from xil_server.serving.process import spawn_server
 
 
 def start_server(args: list[str]) -> tuple[subprocess.Popen[bytes], str]:
     """``xil serve ARGS --port 0`` in its own process; returns it and its target when serving."""
-    ready = Path(tempfile.mkdtemp()) / "port"
-    cmd = [sys.executable, "-m", "xil_cli", "serve", "--port", "0", "--ready-file", str(ready)]
-    proc = subprocess.Popen([*cmd, *args], stdout=subprocess.DEVNULL)
-    deadline = time.monotonic() + 120
-    while not ready.exists():
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            raise RuntimeError("the server did not start")
-        time.sleep(0.05)
-    return proc, f"127.0.0.1:{ready.read_text().strip()}"
+    return spawn_server(["--port", "0", *args], stdout=subprocess.DEVNULL)
 
 
 def stop_server(proc: subprocess.Popen[bytes]) -> None:
@@ -55,15 +44,33 @@ def percentiles(values: list[float]) -> dict[str, float]:
 STATE = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "cube_pos": 3}
 
 
-def paper_sized_model(out: Path) -> Path:
+def save_random_model(out: Path, config: PolicyConfig, spec: PolicySpec) -> Path:
+    """A checkpoint with fresh (seeded) weights: latency does not depend on them. The
+    normalizer is fitted to random data for the float observations (STATE keys)."""
     import torch
 
     from xil_server.policy import Policy
 
+    torch.manual_seed(0)
+    policy = Policy(config, spec)
+    rng = np.random.default_rng(0)
+    stats = {k: rng.normal(size=(64, d)).astype(np.float32) for k, d in STATE.items()}
+    normalizer = Normalizer.fit(stats, rng.uniform(-1, 1, (64, 7)), config.normalization)
+    meta = CheckpointMeta(format_version=FORMAT_VERSION, name=out.name, policy=config, spec=spec)
+    weights = {k: v.numpy() for k, v in policy.state_dict().items()}
+    return save_checkpoint(out, meta, weights, normalizer)
+
+
+def state_spec(*extra: ObservationSpec) -> PolicySpec:
+    """The STATE observations (plus ``extra``) and a 7-d action."""
+    observations = tuple(ObservationSpec(name=k, shape=(d,)) for k, d in STATE.items())
+    return PolicySpec(observations=(*observations, *extra), action_dim=7, task="Lift")
+
+
+def paper_sized_model(out: Path) -> Path:
+    """Embedding 256, 8 decoder-only layers, two 128 px cameras through ResNet-18 + state."""
     cams = ("agentview_image", "robot0_eye_in_hand_image")
-    observations = [ObservationSpec(name=k, shape=(d,)) for k, d in STATE.items()]
-    observations += [ObservationSpec(name=c, shape=(128, 128, 3), dtype="uint8") for c in cams]
-    spec = PolicySpec(observations=tuple(observations), action_dim=7, task="Lift")
+    spec = state_spec(*(ObservationSpec(name=c, shape=(128, 128, 3), dtype="uint8") for c in cams))
     config = PolicyConfig.model_validate(
         {
             "dim": 256,
@@ -75,13 +82,4 @@ def paper_sized_model(out: Path) -> Path:
             "architecture": {"type": "decoder_only", "n_layers": 8},
         }
     )
-    torch.manual_seed(0)
-    policy = Policy(config, spec)
-    rng = np.random.default_rng(0)
-    stats = {k: rng.normal(size=(64, d)).astype(np.float32) for k, d in STATE.items()}
-    normalizer = Normalizer.fit(stats, rng.uniform(-1, 1, (64, 7)), config.normalization)
-    meta = CheckpointMeta(
-        format_version=FORMAT_VERSION, name="paper-sized", policy=config, spec=spec
-    )
-    weights = {k: v.numpy() for k, v in policy.state_dict().items()}
-    return save_checkpoint(out, meta, weights, normalizer)
+    return save_random_model(out, config, spec)

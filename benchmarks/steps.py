@@ -21,14 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, load_checkpoint, save_checkpoint
-from xil_server.config import ObservationSpec, PolicyConfig, PolicySpec
-from xil_server.normalization import Normalizer
+from benchmarks.common import STATE, save_random_model, state_spec
+from xil_server.checkpoint import load_checkpoint
+from xil_server.config import PolicyConfig
 from xil_server.runtime.engine import PolicyEngine, example_observations, load_engine
 from xil_server.samplers import make_plan
 
 STEPS = (1, 4, 8, 12, 16)
-STATE = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "cube_pos": 3}
 HEADS = {"ddpm": {"type": "ddpm"}, "beso": {"type": "beso"}, "rf": {"type": "rf"}}
 ARCHITECTURES = {
     "decoder_only": {"type": "decoder_only", "n_layers": 4},
@@ -37,14 +36,6 @@ ARCHITECTURES = {
 
 
 def build(out: Path, head: Mapping[str, object], architecture: Mapping[str, object]) -> Path:
-    import torch
-
-    from xil_server.policy import Policy
-
-    spec = PolicySpec(
-        observations=tuple(ObservationSpec(name=k, shape=(d,)) for k, d in STATE.items()),
-        action_dim=7,
-    )
     config = PolicyConfig.model_validate(
         {
             "dim": 128,
@@ -53,15 +44,7 @@ def build(out: Path, head: Mapping[str, object], architecture: Mapping[str, obje
             "head": head,
         }
     )
-    torch.manual_seed(0)
-    policy = Policy(config, spec)
-    rng = np.random.default_rng(0)
-    stats = {k: rng.normal(size=(64, d)).astype(np.float32) for k, d in STATE.items()}
-    normalizer = Normalizer.fit(stats, rng.uniform(-1, 1, (64, 7)), config.normalization)
-    meta = CheckpointMeta(format_version=FORMAT_VERSION, name=out.name, policy=config, spec=spec)
-    return save_checkpoint(
-        out, meta, {k: v.numpy() for k, v in policy.state_dict().items()}, normalizer
-    )
+    return save_random_model(out, config, state_spec())
 
 
 def p50(fn: Callable[[], object], runs: int) -> float:

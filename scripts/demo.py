@@ -7,13 +7,10 @@ Starts ``xil serve`` (no --model: the shipped model) as a subprocess on loopback
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
-import tempfile
-import time
-from pathlib import Path
 
 from clients.sim.evaluate import EvalConfig, evaluate, print_summary
+from xil_server.serving.process import spawn_server
 
 
 def main() -> int:
@@ -22,35 +19,18 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed-start", type=int, default=100_000)
     args = parser.parse_args()
-    ready = Path(tempfile.mkdtemp()) / "port"
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "xil_cli",
-            "serve",
-            "--port",
-            str(args.port),
-            "--ready-file",
-            str(ready),
-        ]
-    )
     try:
-        deadline = time.monotonic() + 60
-        while not ready.exists():
-            if server.poll() is not None or time.monotonic() > deadline:
-                print("demo: the server did not start", file=sys.stderr)
-                return 1
-            time.sleep(0.1)
-        port = ready.read_text().strip()
+        server, target = spawn_server(["--port", str(args.port)], timeout_s=60)
+    except RuntimeError as err:
+        print(f"demo: {err}", file=sys.stderr)
+        return 1
+    try:
         print(
             f"demo: evaluating the shipped model on {args.episodes} Lift episodes "
             f"(seeds from {args.seed_start}, disjoint from the training demos 0-99)"
         )
         report = evaluate(
-            EvalConfig(
-                server=f"127.0.0.1:{port}", episodes=args.episodes, seed_start=args.seed_start
-            )
+            EvalConfig(server=target, episodes=args.episodes, seed_start=args.seed_start)
         )
         print_summary(report)
         print(f"demo: success rate {100 * report['success_rate']:.1f} %")

@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -24,6 +23,7 @@ from xil_server.checkpoint import CONFIG_FILE, read_json
 from xil_server.export.onnx import ExportError, export_model
 from xil_server.runtime.engine import load_engine
 from xil_server.serving.config import ServerConfig
+from xil_server.serving.process import spawn_server
 from xil_server.serving.service import PolicyServer
 
 # Run in the server subprocess: any import of torch fails, as on a torch-free machine.
@@ -91,25 +91,17 @@ def exported(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
 
 
 @pytest.fixture(scope="module")
-def torch_free_server(exported: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    ready = tmp_path_factory.mktemp("ready") / "port"
-    cmd = [sys.executable, "-c", BLOCK_TORCH, "serve", "--model", str(exported), "--port", "0"]
-    proc = subprocess.Popen(
-        [*cmd, "--name", "tiny", "--ready-file", str(ready)],
+def torch_free_server(exported: Path) -> Iterator[str]:
+    proc, target = spawn_server(
+        ["--model", str(exported), "--port", "0", "--name", "tiny"],
+        launcher=("-c", BLOCK_TORCH),
+        timeout_s=60,
         cwd=ROOT,
         env={**os.environ, "PYTHONPATH": str(ROOT)},
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
     )
-    deadline = time.monotonic() + 60
-    while not ready.exists():
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            raise RuntimeError(
-                f"torch-free server did not start:\n{proc.communicate()[0].decode()}"
-            )
-        time.sleep(0.05)
-    yield f"127.0.0.1:{ready.read_text().strip()}"
+    yield target
     proc.terminate()
     assert proc.wait(timeout=30) == 0
 

@@ -27,26 +27,17 @@ from xil.v1 import policy_pb2_grpc as pb_grpc
 from xil_server.export.onnx import export_model
 from xil_server.runtime.engine import PolicyEngine, load_engine
 from xil_server.serving.config import ServerConfig
+from xil_server.serving.process import spawn_server
 from xil_server.serving.server import load_models
 from xil_server.serving.service import PolicyServer
 
 SLOW_STEPS = 3000  # about a second of denoising for the tiny model
 
 
-def start(args: list[str], tmp: Path) -> tuple[subprocess.Popen[str], str]:
+def start(args: list[str]) -> tuple[subprocess.Popen[str], str]:
     """`xil serve ARGS` in a subprocess; returns it and its target once it is serving."""
-    ready = tmp / f"ready-{time.monotonic_ns()}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "xil_cli", "serve", "--ready-file", str(ready), *args],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
-    deadline = time.monotonic() + 60
-    while not ready.exists():
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            raise RuntimeError(f"server did not start:\n{proc.communicate()[0]}")
-        time.sleep(0.05)
-    return proc, f"127.0.0.1:{ready.read_text().strip()}"
+    pipe = {"stdout": subprocess.PIPE, "stderr": subprocess.STDOUT, "text": True}
+    return spawn_server(args, timeout_s=60, cwd=ROOT, **pipe)
 
 
 def free_port() -> int:
@@ -75,7 +66,7 @@ def test_sigterm_drains_without_losing_an_in_flight_request(
     # Generous limits: on a busy machine the slow request takes longer, never too little.
     metrics_port = free_port()
     args = ["--model", str(slow_model), "--port", "0", "--drain-s", "120"]
-    proc, target = start([*args, "--metrics-port", str(metrics_port)], tmp_path)
+    proc, target = start([*args, "--metrics-port", str(metrics_port)])
     result: dict[str, object] = {}
     sending = threading.Event()
 
@@ -374,7 +365,7 @@ def test_model_repository(tmp_path: Path, tiny_model: Path) -> None:
 
 def test_session_survives_a_server_restart(tiny_model: Path, tmp_path: Path) -> None:
     port = str(free_port())
-    proc, target = start(["--model", str(tiny_model), "--port", port], tmp_path)
+    proc, target = start(["--model", str(tiny_model), "--port", port])
     frames = [observation(SPEC, seed=i) for i in range(4)]
     try:
         with PolicyClient(target, timeout_s=30) as client:
@@ -383,7 +374,7 @@ def test_session_survives_a_server_restart(tiny_model: Path, tmp_path: Path) -> 
             session.step(frames[1])
             proc.send_signal(signal.SIGKILL)
             proc.wait()
-            proc, _ = start(["--model", str(tiny_model), "--port", port], tmp_path)
+            proc, _ = start(["--model", str(tiny_model), "--port", port])
             chunk = session.step(frames[2])  # reconnects, replays frames[1], continues
             assert chunk is not None and chunk.actions.shape == (4, 7)
             assert session.reconnected == 1
@@ -398,7 +389,7 @@ def test_unary_calls_wait_out_a_short_outage(tiny_model: Path, tmp_path: Path) -
     with PolicyClient(f"127.0.0.1:{port}", timeout_s=30) as client:
         starter = threading.Timer(
             1.0,
-            lambda: holder.append(start(["--model", str(tiny_model), "--port", port], tmp_path)[0]),
+            lambda: holder.append(start(["--model", str(tiny_model), "--port", port])[0]),
         )
         holder: list[subprocess.Popen[str]] = []
         starter.start()
