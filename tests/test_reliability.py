@@ -4,6 +4,7 @@ status code and message while a well-behaved session keeps receiving correct act
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
@@ -213,18 +214,27 @@ def test_stream_without_token_is_refused(hardened: PolicyServer) -> None:
     assert info.value.code() == grpc.StatusCode.UNAUTHENTICATED
 
 
-def test_session_limit(hardened: PolicyServer) -> None:
-    with PolicyClient(hardened.target, token=TOKEN) as client:
-        open_now = len(hardened.sessions)
-        sessions = [client.session() for _ in range(MAX_SESSIONS - open_now)]
-        try:
+def test_session_limit(tiny_engine: PolicyEngine) -> None:
+    # Its own server: the suite's well-behaved session reopens its stream in a loop, so
+    # counting the shared server's open sessions would race with it.
+    config = ServerConfig(port=0, sessions={"max_sessions": 3, "idle_timeout_s": 30})
+    server = PolicyServer({"tiny": tiny_engine}, config).start()
+    try:
+        with PolicyClient(server.target) as client:
+            sessions = [client.session() for _ in range(3)]
             with pytest.raises(Exception) as info:
                 client.session()
             assert "RESOURCE_EXHAUSTED" in str(info.value)
-            assert f"limit of {MAX_SESSIONS}" in str(info.value)
-        finally:
+            assert "limit of 3" in str(info.value)
             for s in sessions:
                 s.close()
+            deadline = time.monotonic() + 10
+            while len(server.sessions) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert len(server.sessions) == 0, "closed sessions were not freed"
+            client.session().close()
+    finally:
+        server.stop()
 
 
 def test_health_needs_no_token(hardened: PolicyServer) -> None:
