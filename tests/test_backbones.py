@@ -14,6 +14,7 @@ from torch import nn
 
 from tests.conftest import SPEC, observation, randomize, tiny_config, write_model
 from xil_server.backbones import BACKBONES, match_parameters, mixer_parameters
+from xil_server.backbones.mamba import selective_scan
 from xil_server.backbones.xlstm import mlstm_parallel
 from xil_server.config import MambaConfig, TransformerConfig, XLSTMConfig
 from xil_server.layers import CausalDepthwiseConv1d
@@ -55,6 +56,32 @@ def test_causal_conv_equals_a_left_padded_conv1d() -> None:
     expected = F.conv1d(padded, conv.weight, conv.bias, groups=6).transpose(1, 2)
     with torch.no_grad():
         torch.testing.assert_close(conv(x), expected)
+
+
+def test_selective_scan_equals_the_recurrence_written_out() -> None:
+    """h_t = exp(dt_t a) h_{t-1} + dt_t b_t x_t, y_t = c_t . h_t, one element at a time,
+    values and gradients (the vectorised scan is what training differentiates)."""
+    gen = torch.Generator().manual_seed(0)
+    bsz, n, e, s = 2, 5, 3, 4
+    x, dt = torch.randn(bsz, n, e, generator=gen), torch.rand(bsz, n, e, generator=gen)
+    a = -torch.rand(e, s, generator=gen) - 0.1
+    b, c = torch.randn(bsz, n, s, generator=gen), torch.randn(bsz, n, s, generator=gen)
+    inputs = [t.requires_grad_() for t in (x, dt, a, b, c)]
+    y = selective_scan(*inputs)
+    want = torch.zeros(bsz, n, e)
+    for i in range(bsz):
+        for j in range(e):
+            for k in range(s):
+                h = torch.tensor(0.0)
+                for t in range(n):
+                    h = torch.exp(dt[i, t, j] * a[j, k]) * h + dt[i, t, j] * b[i, t, k] * x[i, t, j]
+                    want[i, t, j] = want[i, t, j] + c[i, t, k] * h
+    torch.testing.assert_close(y, want, rtol=1e-5, atol=1e-6)
+    weights = torch.randn(bsz, n, e, generator=gen)
+    got = torch.autograd.grad((y * weights).sum(), inputs)
+    expected = torch.autograd.grad((want * weights).sum(), inputs)
+    for g, w in zip(got, expected, strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-5)
 
 
 def test_mlstm_parallel_form_equals_the_recurrence() -> None:

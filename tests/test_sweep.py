@@ -83,3 +83,45 @@ def test_cli_refuses_a_bad_axis_before_training(demos: Path, tmp_path: Path) -> 
     assert out.returncode == 2
     assert "nope" in out.stderr and "Traceback" not in out.stderr
     assert not (tmp_path / "s" / "head-beso").exists()
+
+
+def _cell(backbone: str, head: str, successes: int) -> dict[str, object]:
+    return {
+        "cell": f"backbone-{backbone}__head-{head}",
+        "axes": {"backbone": backbone, "head": head},
+        "success_rate": successes / 50,
+        "success_ci95": [0.8, 0.99],
+        "successes": successes,
+        "episodes": 50,
+        "seed_start": 100000,
+        "mean_episode_length": 50.0,
+        "latency_p50_ms": 10.0,
+        "parameters": 1000,
+        "train_steps": 2000,
+        "batch_size": 128,
+        "train_s": 60.0,
+    }
+
+
+def test_sweep_table_merges_rows_of_several_sweeps(tmp_path: Path) -> None:
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps({"command": "xil sweep A", "cells": [_cell("transformer", "bc", 49)]}))
+    rows_b = [_cell("mamba", "rf", 47), _cell("mamba", "bc", 45)]
+    b.write_text(json.dumps({"commands": ["xil sweep B"], "cells": rows_b}))
+    out = subprocess.run(
+        [sys.executable, "-m", "xil_cli", "sweep-table", str(a), str(b), "--out", str(tmp_path / "t")],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    table = (tmp_path / "t.md").read_text()
+    assert "| backbone \\\\ head | bc | rf |" in table
+    assert "| transformer | 98 % (80-99) | - |" in table  # a cell no sweep ran shows "-"
+    assert "| mamba | 90 % (80-99) | 94 % (80-99) |" in table
+    assert "Command: `xil sweep A`" in table and "Command: `xil sweep B`" in table
+    assert len(json.loads((tmp_path / "t.json").read_text())["cells"]) == 3
+    twice = subprocess.run(
+        [sys.executable, "-m", "xil_cli", "sweep-table", str(b), str(b), "--out", str(tmp_path / "u")],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert twice.returncode != 0 and "already in an earlier file" in twice.stderr
+    assert not (tmp_path / "u.md").exists()

@@ -158,6 +158,16 @@ def _sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sweep_table(args: argparse.Namespace) -> int:
+    from training.sweep import merge_results, write_table
+
+    cells, commands = merge_results(args.results)
+    write_table(args.out, cells, commands)
+    print(args.out.with_suffix(".md").read_text())
+    print(f"xil sweep-table: {len(cells)} cells -> {args.out}.md and {args.out}.json")
+    return 0
+
+
 def _export(args: argparse.Namespace) -> int:
     from xil_server.export.onnx import export_model
 
@@ -298,6 +308,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=int, default=200)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_sweep)
+
+    p = sub.add_parser("sweep-table", help="one table from several sweeps' results.json")
+    p.add_argument("results", type=Path, nargs="+", help="results.json files, in row order")
+    p.add_argument("--out", type=Path, required=True, help="writes OUT.md and OUT.json")
+    p.set_defaults(func=_sweep_table)
 
     p = sub.add_parser("export", help="export a checkpoint to ONNX (served without torch)")
     p.add_argument("--model", type=Path, required=True, help="checkpoint directory")

@@ -30,15 +30,17 @@ def selective_scan(
     """x, dt (B, N, E); a (E, S); b, c (B, N, S) -> y (B, N, E), sequentially in N."""
     decay = torch.exp(dt[..., None] * a)  # (B, N, E, S), in (0, 1]: a < 0, dt > 0
     drive = (dt * x)[..., None] * b[:, :, None, :]  # (B, N, E, S)
+    # unbind once rather than index per step: each indexed slice's backward would allocate
+    # and zero-fill a whole (B, N, E, S) gradient (3x slower training on CPU).
+    decays, drives = decay.unbind(1), drive.unbind(1)
     # h_{-1} = 0, so h_0 = drive_0: no zeros tensor, whose shape the tracer would freeze.
-    h = drive[:, 0]
+    h = drives[0]
     states = [h]
-    for t in range(1, x.shape[1]):
-        h = decay[:, t] * h + drive[:, t]
+    for t in range(1, len(drives)):
+        h = torch.addcmul(drives[t], decays[t], h)  # decay_t * h_{t-1} + drive_t
         states.append(h)
     hs = torch.stack(states, dim=1)  # (B, N, E, S)
-    return (hs * c[:, :, None, :]).sum(-1)
-
+    return torch.einsum("bnes,bns->bne", hs, c)
 
 class Mamba(nn.Module):
     def __init__(self, cfg: MambaConfig, dim: int) -> None:
