@@ -77,6 +77,8 @@ def test_selective_scan_equals_the_recurrence_written_out() -> None:
                     h = torch.exp(dt[i, t, j] * a[j, k]) * h + dt[i, t, j] * b[i, t, k] * x[i, t, j]
                     want[i, t, j] = want[i, t, j] + c[i, t, k] * h
     torch.testing.assert_close(y, want, rtol=1e-5, atol=1e-6)
+    with torch.no_grad():  # inference and export take the plain loop, training the Function
+        torch.testing.assert_close(selective_scan(x, dt, a, b, c), want, rtol=1e-5, atol=1e-6)
     weights = torch.randn(bsz, n, e, generator=gen)
     got = torch.autograd.grad((y * weights).sum(), inputs)
     expected = torch.autograd.grad((want * weights).sum(), inputs)

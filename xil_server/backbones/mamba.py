@@ -15,6 +15,7 @@ With X-IL's sequences (tens of tokens) the loop is cheap next to the projections
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -27,11 +28,16 @@ from xil_server.layers import CausalDepthwiseConv1d
 def selective_scan(
     x: torch.Tensor, dt: torch.Tensor, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor
 ) -> torch.Tensor:
-    """x, dt (B, N, E); a (E, S); b, c (B, N, S) -> y (B, N, E), sequentially in N."""
+    """x, dt (B, N, E); a (E, S); b, c (B, N, S) -> y (B, N, E), sequentially in N.
+
+    Training goes through :class:`_ScanFunction` (a hand-written backward, about 2x faster
+    on CPU than autograd through the loop); inference and ONNX export run the plain loop,
+    which the exporter unrolls. Both compute the same recurrence.
+    """
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (x, dt, a, b, c)):
+        return _ScanFunction.apply(x, dt, a, b, c)
     decay = torch.exp(dt[..., None] * a)  # (B, N, E, S), in (0, 1]: a < 0, dt > 0
     drive = (dt * x)[..., None] * b[:, :, None, :]  # (B, N, E, S)
-    # unbind once rather than index per step: each indexed slice's backward would allocate
-    # and zero-fill a whole (B, N, E, S) gradient (3x slower training on CPU).
     decays, drives = decay.unbind(1), drive.unbind(1)
     # h_{-1} = 0, so h_0 = drive_0: no zeros tensor, whose shape the tracer would freeze.
     h = drives[0]
@@ -40,7 +46,53 @@ def selective_scan(
         h = torch.addcmul(drives[t], decays[t], h)  # decay_t * h_{t-1} + drive_t
         states.append(h)
     hs = torch.stack(states, dim=1)  # (B, N, E, S)
-    return torch.einsum("bnes,bns->bne", hs, c)
+    return (hs * c[:, :, None, :]).sum(-1)
+
+
+class _ScanFunction(torch.autograd.Function):
+    """The selective scan with its backward written out, for training.
+
+    Autograd through the loop keeps every intermediate and allocates a gradient per step;
+    here only the states ``hs`` (B, N, E, S) are kept and the decays are recomputed.
+    Backward, with g_t = dL/dh_t summed over every later use of h_t:
+    ``g_t = c_t dy_t + decay_{t+1} g_{t+1}``; ``d decay_t = g_t h_{t-1}``; ``d drive_t = g_t``.
+    """
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        x: torch.Tensor,
+        dt: torch.Tensor,
+        a: torch.Tensor,
+        b: torch.Tensor,
+        c: torch.Tensor,
+    ) -> torch.Tensor:
+        decay = torch.exp(dt[..., None] * a)
+        hs = (dt * x)[..., None] * b[:, :, None, :]  # the drives, turned into states in place
+        for t in range(1, x.shape[1]):
+            hs[:, t].addcmul_(decay[:, t], hs[:, t - 1])
+        ctx.save_for_backward(x, dt, a, b, c, hs)
+        return (hs * c[:, :, None, :]).sum(-1)
+
+    @staticmethod
+    def backward(ctx: Any, dy: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        x, dt, a, b, c, hs = ctx.saved_tensors
+        decay = torch.exp(dt[..., None] * a)
+        g = dy[..., None] * c[:, :, None, :]  # (B, N, E, S), direct use of h_t in y_t
+        for t in range(x.shape[1] - 2, -1, -1):
+            g[:, t].addcmul_(decay[:, t + 1], g[:, t + 1])
+        # Products and sums rather than einsum: its bmm path copies per batch element here.
+        dc = (hs * dy[..., None]).sum(2)
+        # d decay_t = g_t h_{t-1}; decay = exp(dt a) -> d(dt a) = d decay * decay.
+        dlog = torch.zeros_like(g)
+        dlog[:, 1:] = g[:, 1:] * hs[:, :-1] * decay[:, 1:]
+        ddt = (dlog * a).sum(-1)
+        da = (dlog * dt[..., None]).sum((0, 1))
+        # drive = (dt x) b -> d(dt x) = sum_S g b; db = sum_E g (dt x).
+        dtx = (g * b[:, :, None, :]).sum(-1)
+        db = (g * (dt * x)[..., None]).sum(2)
+        return dtx * dt, ddt + dtx * x, da, db, dc
+
 
 class Mamba(nn.Module):
     def __init__(self, cfg: MambaConfig, dim: int) -> None:
