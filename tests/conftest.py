@@ -17,6 +17,7 @@ from xil_server.config import (
     PolicySpec,
     StateEncoderConfig,
 )
+from xil_server.language import example_instructions
 from xil_server.normalization import NormalizationConfig, Normalizer
 from xil_server.policy import Policy
 from xil_server.runtime.engine import PolicyEngine, load_engine
@@ -58,6 +59,26 @@ ENCODER_EXAMPLES: dict[str, dict[str, object]] = {
     "resnet": {"type": "resnet", "keys": ["agentview", "wrist"], "depth": 18, "shared": False},
     "dp3": {"type": "dp3", "n_samples": 32, "use_rgb": True},
     "point_attention": {"type": "point_attention", "n_layers": 2, "width": 32, "n_samples": 16},
+    "task_embedding": {
+        "type": "task_embedding",
+        "instructions": ["pick up the cube", "open the door", "stack the blocks"],
+    },
+    # A tiny tower, random init, the byte-level tokenizer (context fits CLIP_EXAMPLES).
+    "clip": {
+        "type": "clip",
+        **{"width": 32, "layers": 2, "heads": 2, "context": 40, "vocab_size": 259},
+        "embed_dim": 16,
+    },
+}
+
+# The encoder cases of the contract tests: each example alone, and FiLM-ResNet, which needs
+# a language encoder beside it.
+ENCODER_CASES: dict[str, list[dict[str, object]]] = {
+    **{name: [example] for name, example in ENCODER_EXAMPLES.items()},
+    "resnet_film": [
+        {**ENCODER_EXAMPLES["resnet"], "film": True, "shared": True},
+        ENCODER_EXAMPLES["task_embedding"],
+    ],
 }
 
 
@@ -73,6 +94,13 @@ def tiny_config(**overrides: object) -> PolicyConfig:
     }
     base.update(overrides)
     return PolicyConfig.model_validate(base)
+
+
+def instructions(config: PolicyConfig, batch: int) -> list[str] | None:
+    """One valid instruction per row (differing between rows) for a language-conditioned
+    config; None for the others, which ignore instructions."""
+    language = config.language()
+    return None if language is None else example_instructions(language, batch)
 
 
 def randomize(policy: Policy, seed: int = 0) -> Policy:

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from clients.client import PolicyClient, PolicyError
-from tests.conftest import ROOT, SPEC, VISION_SPEC, observation, write_model
-from tests.test_policy_contract import COMBOS, ENCODER_TYPES, combo, encoder_config
+from tests.conftest import ROOT, SPEC, VISION_SPEC, instructions, observation, write_model
+from tests.test_policy_contract import COMBOS, ENCODER_CASE_NAMES, combo, encoder_config
 from xil import tensors
 from xil.v1 import policy_pb2 as pb
 from xil.v1 import policy_pb2_grpc as pb_grpc
@@ -61,14 +61,17 @@ def test_export_parity_for_every_combination(
     assert meta["export"]["opset"] == 17 and meta["export"]["tolerance"] == 1e-4
 
 
-@pytest.mark.parametrize("encoder", ENCODER_TYPES)
+@pytest.mark.parametrize("encoder", ENCODER_CASE_NAMES)
 def test_export_parity_for_every_encoder(tmp_path: Path, encoder: str) -> None:
-    model = write_model(tmp_path / "m", encoder_config(encoder), VISION_SPEC)
+    cfg = encoder_config(encoder)
+    model = write_model(tmp_path / "m", cfg, VISION_SPEC)
     report = export_model(model, tmp_path / "onnx")
     assert max(report.max_abs_diff.values()) <= 1e-4, report.max_abs_diff
     obs = observation(VISION_SPEC, (4, 2), seed=5)
-    a = load_engine(model).predict(obs, 4, [np.random.default_rng(i) for i in range(4)])
-    b = load_engine(tmp_path / "onnx").predict(obs, 4, [np.random.default_rng(i) for i in range(4)])
+    texts = instructions(cfg, 4)
+    rngs = lambda: [np.random.default_rng(i) for i in range(4)]  # noqa: E731
+    a = load_engine(model).predict(obs, 4, rngs(), texts)
+    b = load_engine(tmp_path / "onnx").predict(obs, 4, rngs(), texts)
     np.testing.assert_allclose(a.actions, b.actions, atol=1e-4)
 
 

@@ -11,10 +11,12 @@ import pytest
 import torch
 
 from tests.conftest import (
+    ENCODER_CASES,
     ENCODER_EXAMPLES,
     SPEC,
     VISION_SPEC,
     fake_data,
+    instructions,
     observation,
     tiny_config,
     write_model,
@@ -73,41 +75,51 @@ def test_every_axis_has_members() -> None:
     assert set(HEAD_TYPES) == set(HEAD_EXAMPLES), "add an example for each new head"
 
 
-def encoder_config(encoder: str) -> PolicyConfig:
-    return tiny_config(encoders=[ENCODER_EXAMPLES[encoder]])
+ENCODER_CASE_NAMES = list(ENCODER_CASES)
+
+
+def encoder_config(case: str) -> PolicyConfig:
+    return tiny_config(encoders=ENCODER_CASES[case])
 
 
 def torch_obs(spec, lead: tuple[int, ...], seed: int = 0) -> dict[str, torch.Tensor]:  # type: ignore[no-untyped-def]
     return {k: torch.from_numpy(v) for k, v in observation(spec, lead, seed).items()}
 
 
-@pytest.mark.parametrize("encoder", ENCODER_TYPES)
+@pytest.mark.parametrize("encoder", ENCODER_CASE_NAMES)
 def test_encoder_declares_its_tokens(encoder: str) -> None:
     cfg = encoder_config(encoder)
     policy = Policy(cfg, VISION_SPEC)
-    (enc,) = policy.encoders
-    tokens = enc(torch_obs(VISION_SPEC, (3, cfg.obs_history)))
-    assert tokens.shape == (3, enc.n_tokens, cfg.dim)  # declared, not discovered
-    pred = policy.denoise(
-        policy.encode(torch_obs(VISION_SPEC, (3, cfg.obs_history))),
-        torch.randn(3, cfg.chunk, 7),
-        torch.zeros(3),
-    )
+    texts = instructions(cfg, 3)
+    obs = policy.with_language(torch_obs(VISION_SPEC, (3, cfg.obs_history)), texts)
+    for enc in policy.encoders:
+        tokens = enc(obs)
+        assert tokens.shape == (3, enc.n_tokens, cfg.dim)  # declared, not discovered
+    pred = policy.denoise(policy.encode(obs), torch.randn(3, cfg.chunk, 7), torch.zeros(3))
     assert pred.shape == (3, cfg.chunk, 7)
 
 
-@pytest.mark.parametrize("encoder", ENCODER_TYPES)
+# FiLM-ResNet trains as the ResNet does (30 s more on two cores); that its FiLM layers learn is
+# tests/test_language.py::test_film_layers_get_gradients.
+@pytest.mark.parametrize("encoder", [c for c in ENCODER_CASE_NAMES if c != "resnet_film"])
 def test_encoder_training_steps_reduce_loss(encoder: str) -> None:
     torch.manual_seed(0)
     cfg = encoder_config(encoder)
     policy = Policy(cfg, VISION_SPEC)
     obs = torch_obs(VISION_SPEC, (8, cfg.obs_history))
     actions = torch.rand(8, cfg.chunk, 7) * 2 - 1
-    assert_training_reduces_loss(policy, obs, actions, steps=30, probes=4)
+    assert_training_reduces_loss(
+        policy, obs, actions, steps=30, probes=4, texts=instructions(cfg, 8)
+    )
 
 
 def assert_training_reduces_loss(
-    policy: Policy, obs: dict[str, torch.Tensor], actions: torch.Tensor, steps: int, probes: int
+    policy: Policy,
+    obs: dict[str, torch.Tensor],
+    actions: torch.Tensor,
+    steps: int,
+    probes: int,
+    texts: list[str] | None = None,
 ) -> None:
     """A few AdamW steps on one fixed batch cut the loss by at least 20 %."""
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
@@ -115,24 +127,25 @@ def assert_training_reduces_loss(
     def mean_loss() -> float:
         torch.manual_seed(123)  # the same noise draws before and after training
         with torch.no_grad():
-            return float(np.mean([policy.loss(obs, actions).item() for _ in range(probes)]))
+            return float(np.mean([policy.loss(obs, actions, texts).item() for _ in range(probes)]))
 
     before = mean_loss()
     for _ in range(steps):
-        loss = policy.loss(obs, actions)
+        loss = policy.loss(obs, actions, texts)
         opt.zero_grad()
         loss.backward()
         opt.step()
     assert mean_loss() < 0.8 * before
 
 
-@pytest.mark.parametrize("encoder", ENCODER_TYPES)
+@pytest.mark.parametrize("encoder", ENCODER_CASE_NAMES)
 def test_encoder_save_load_reproduces_actions(tmp_path: Path, encoder: str) -> None:
     cfg = encoder_config(encoder)
     path = write_model(tmp_path / "m", cfg, VISION_SPEC)
     obs = observation(VISION_SPEC, (2, cfg.obs_history))
-    a = load_engine(path).predict(obs, 4, [np.random.default_rng(s) for s in (1, 2)])
-    b = load_engine(path).predict(obs, 4, [np.random.default_rng(s) for s in (1, 2)])
+    texts = instructions(cfg, 2)
+    a = load_engine(path).predict(obs, 4, [np.random.default_rng(s) for s in (1, 2)], texts)
+    b = load_engine(path).predict(obs, 4, [np.random.default_rng(s) for s in (1, 2)], texts)
     np.testing.assert_array_equal(a.actions, b.actions)
 
 

@@ -66,6 +66,10 @@ class ResNetEncoderConfig(Strict):
     depth: Literal[18, 34] = 18
     norm: Literal["group", "batch"] = "group"
     shared: bool = Field(False, description="one trunk for every camera")
+    film: bool = Field(
+        False,
+        description="FiLM-ResNet: condition each stage on the policy's language encoder",
+    )
 
 
 class _PointCloudBase(Strict):
@@ -95,8 +99,82 @@ class PointAttentionEncoderConfig(_PointCloudBase):
     width: int = Field(128, ge=8)
 
 
+class _LanguageBase(Strict):
+    """A language goal: the request's instruction -> one token. Reads no observation key."""
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        return ()
+
+
+class TaskEmbeddingConfig(_LanguageBase):
+    """A learned embedding per known instruction. The table travels in config.json, so a
+    served model can say which instructions it knows and refuse any other."""
+
+    type: Literal["task_embedding"] = "task_embedding"
+    instructions: tuple[str, ...] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> TaskEmbeddingConfig:
+        repeated = sorted({i for i in self.instructions if self.instructions.count(i) > 1})
+        if repeated:
+            raise ValueError(f"instructions are listed more than once: {repeated}")
+        if "" in self.instructions:
+            raise ValueError("an instruction cannot be the empty string (it means 'none sent')")
+        return self
+
+
+# Byte-level tokenizer: id 0 pads, bytes are 1..256, then start- and end-of-text.
+BYTE_VOCAB = 259
+
+
+class ClipTextConfig(_LanguageBase):
+    """The CLIP text tower (frozen), then a trained projection to the token width. The
+    defaults are ViT-B/32's text tower; smaller sizes exist for tests.
+
+    ``weights``: a local safetensors file with OpenAI CLIP names (``token_embedding.weight``,
+    ``positional_embedding``, ``transformer.resblocks.N.*``, ``ln_final.*``,
+    ``text_projection``; a full CLIP state_dict works too), read when a policy is first
+    built; nothing is ever downloaded. None: random init (tests). ``tokenizer``: a local
+    ``tokenizer.json`` (Hugging Face ``tokenizers`` format, e.g. CLIP's); None: a
+    deterministic byte-level tokenizer, which real CLIP weights cannot read.
+    """
+
+    type: Literal["clip"] = "clip"
+    weights: str | None = None
+    tokenizer: str | None = None
+    width: int = Field(512, gt=0)
+    layers: int = Field(12, ge=1)
+    heads: int = Field(8, ge=1)
+    context: int = Field(77, ge=3, description="token ids per instruction, SOT and EOT included")
+    vocab_size: int = Field(49408, gt=0)
+    embed_dim: int = Field(512, gt=0, description="text_projection output width")
+
+    @model_validator(mode="after")
+    def _check(self) -> ClipTextConfig:
+        if self.width % self.heads:
+            raise ValueError(f"clip width ({self.width}) must be divisible by heads ({self.heads})")
+        if self.weights is not None and self.tokenizer is None:
+            raise ValueError(
+                "clip weights need CLIP's own tokenizer: pass tokenizer: path/to/tokenizer.json "
+                "(the byte-level fallback gives token ids the weights were not trained on)"
+            )
+        if self.tokenizer is None and self.vocab_size < BYTE_VOCAB:
+            raise ValueError(
+                f"the byte-level tokenizer needs vocab_size >= {BYTE_VOCAB}, got {self.vocab_size}"
+            )
+        return self
+
+
+LanguageConfig = TaskEmbeddingConfig | ClipTextConfig
+
 EncoderConfig = Annotated[
-    StateEncoderConfig | ResNetEncoderConfig | DP3EncoderConfig | PointAttentionEncoderConfig,
+    StateEncoderConfig
+    | ResNetEncoderConfig
+    | DP3EncoderConfig
+    | PointAttentionEncoderConfig
+    | TaskEmbeddingConfig
+    | ClipTextConfig,
     Field(discriminator="type"),
 ]
 
@@ -297,7 +375,28 @@ class PolicyConfig(Strict):
         heads = self.backbone.n_heads if isinstance(self.backbone, TransformerConfig) else 1
         if self.dim % heads:
             raise ValueError(f"dim ({self.dim}) must be divisible by backbone.n_heads ({heads})")
+        self._check_language()
         return self
+
+    def _check_language(self) -> None:
+        languages = [e.type for e in self.encoders if isinstance(e, LanguageConfig)]
+        if len(languages) > 1:
+            raise ValueError(
+                f"at most one language encoder per policy (one instruction per request), got "
+                f"{languages}"
+            )
+        for i, enc in enumerate(self.encoders):
+            if isinstance(enc, ResNetEncoderConfig) and enc.film and not languages:
+                raise ValueError(
+                    f"encoders[{i}] (resnet) has film: true, which conditions on the "
+                    "instruction, but no language encoder is configured: add "
+                    "{type: task_embedding, instructions: [...]} or {type: clip} to encoders, "
+                    "or set film: false"
+                )
+
+    def language(self) -> LanguageConfig | None:
+        """The language encoder's config, None for a policy without language goals."""
+        return next((e for e in self.encoders if isinstance(e, LanguageConfig)), None)
 
     def observation_keys(self) -> tuple[str, ...]:
         """Every observation key some encoder reads, in first-use order."""

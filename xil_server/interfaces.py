@@ -20,6 +20,10 @@ class ObservationEncoder(nn.Module, ABC):
     @abstractmethod
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor: ...
 
+    def load_pretrained(self) -> None:
+        """Load external pretrained weights the config names (e.g. CLIP's). Called when a
+        policy is first built, not when a checkpoint's own weights replace them anyway."""
+
 
 class Architecture(nn.Module, ABC):
     """The denoiser network, in two phases so no work repeats per denoising step."""

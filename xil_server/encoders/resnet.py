@@ -5,6 +5,10 @@ Plain torch (torchvision does not import beside the CPU torch build here), with
 torchvision's parameter names (``conv1``, ``bn1``, ``layer1.0.conv1``, ``layer1.0.downsample.0``,
 ...), so a torchvision ResNet state_dict loads into the trunk. With ``norm: group`` the norm
 layers are GroupNorm (as in X-IL); their affine weights keep the ``bn*`` names.
+
+FiLM-ResNet (``film: true``): after each stage, ``x * (1 + gamma) + beta`` with (gamma, beta)
+a Linear of the language embedding, zero-initialised so it starts as the plain ResNet. The
+FiLM layers live beside the trunk, not in it, so the trunk keeps torchvision's names.
 """
 
 from __future__ import annotations
@@ -14,8 +18,10 @@ from torch import nn
 
 from xil_server.config import PolicySpec, ResNetEncoderConfig
 from xil_server.interfaces import ObservationEncoder
+from xil_server.language import LANGUAGE_KEY
 
 _BLOCKS = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
+_WIDTHS = (64, 128, 256, 512)  # channels after each stage
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -57,18 +63,40 @@ class ResNetTrunk(nn.Module):
         self.bn1 = norm_layer(norm, 64)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
-        widths, c_in = (64, 128, 256, 512), 64
-        for i, (width, n) in enumerate(zip(widths, _BLOCKS[depth], strict=True)):
+        c_in = 64
+        for i, (width, n) in enumerate(zip(_WIDTHS, _BLOCKS[depth], strict=True)):
             blocks = [BasicBlock(c_in if j == 0 else width, width, 2 if (j == 0 and i) else 1, norm)
                       for j in range(n)]  # fmt: skip
             setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
             c_in = width
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, film: FiLM | None = None, cond: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``film`` with its condition ``cond`` (N, D) modulates each stage's output."""
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
-        for i in range(1, 5):  # layer1..layer4: torchvision's names, set in __init__
-            x = getattr(self, f"layer{i}")(x)
+        for i in range(4):  # layer1..layer4: torchvision's names, set in __init__
+            x = getattr(self, f"layer{i + 1}")(x)
+            if film is not None and cond is not None:
+                x = film(i, x, cond)
         return x.mean(dim=(2, 3))
+
+
+class FiLM(nn.Module):
+    """Per stage, Linear(D, 2C) of the condition -> (gamma, beta); zero-initialised."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        layers = [nn.Linear(dim, 2 * c) for c in _WIDTHS]
+        for layer in layers:
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+        self.layers = nn.ModuleList(layers)
+
+    def forward(self, stage: int, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """x (N, C, H, W), cond (N, D) -> x * (1 + gamma) + beta, (N, C, H, W)."""
+        gamma, beta = self.layers[stage](cond)[:, :, None, None].chunk(2, dim=1)
+        return x * (1 + gamma) + beta
 
 
 class ResNetEncoder(ObservationEncoder):
@@ -89,6 +117,8 @@ class ResNetEncoder(ObservationEncoder):
         self.n_tokens = obs_history * len(self.keys)
         n_trunks = 1 if cfg.shared else len(self.keys)
         self.trunks = nn.ModuleList(ResNetTrunk(cfg.depth, cfg.norm) for _ in range(n_trunks))
+        # One FiLM per trunk: a camera's trunk learns its own response to the instruction.
+        self.films = nn.ModuleList(FiLM(dim) for _ in range(n_trunks)) if cfg.film else None
         self.proj = nn.Linear(ResNetTrunk.out_dim, dim)
         self.register_buffer(
             "mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False
@@ -101,7 +131,11 @@ class ResNetEncoder(ObservationEncoder):
             image = obs[key]
             b, t = image.shape[:2]
             x = image.reshape(b * t, *image.shape[2:]).permute(0, 3, 1, 2).float() / 255.0
-            trunk = self.trunks[0 if len(self.trunks) == 1 else i]
-            tokens.append(self.proj(trunk((x - self.mean) / self.std)).view(b, t, -1))
+            j = 0 if len(self.trunks) == 1 else i
+            film, cond = None, None
+            if self.films is not None:  # the language embedding (B, D), once per frame
+                film, cond = self.films[j], obs[LANGUAGE_KEY].float().repeat_interleave(t, dim=0)
+            features = self.trunks[j]((x - self.mean) / self.std, film, cond)
+            tokens.append(self.proj(features).view(b, t, -1))
         # (B, T, n_cameras, D) -> (B, T * n_cameras, D)
         return torch.stack(tokens, dim=2).flatten(1, 2)

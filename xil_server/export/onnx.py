@@ -3,10 +3,13 @@
 The exported directory holds ``encode.onnx`` (observations -> context), ``denoise.onnx``
 (context, noisy actions, noise level -> prediction), ``config.json`` (the checkpoint's config,
 spec and provenance plus an ``export`` record: opset, tolerance, measured parity) and
-``normalizer.safetensors``. Both graphs have a dynamic batch axis. Before anything is written
+``normalizer.safetensors``. A language-conditioned model also gets ``language.onnx``
+(instruction token ids -> language embedding, run once per distinct instruction), and its
+encode graph takes that embedding as one more input. Every graph has a dynamic batch axis. Before anything is written
 the exporter runs the torch and onnxruntime engines on the same observations and the same
 noise, at 1, the default and the maximum number of steps, and at a batch size other than the
-example's (dynamic axes can be frozen silently), and refuses above the tolerance.
+example's (dynamic axes can be frozen silently), with one instruction per row where the model
+takes instructions, and refuses above the tolerance.
 """
 
 from __future__ import annotations
@@ -28,9 +31,11 @@ from xil_server.checkpoint import (
     load_checkpoint,
     publish_permissions,
 )
+from xil_server.encoders import LanguageEncoder
+from xil_server.language import LANGUAGE_KEY, example_instructions
 from xil_server.policy import Policy
 from xil_server.runtime.engine import PolicyEngine, example_observations
-from xil_server.runtime.onnx_runtime import DENOISE_FILE, ENCODE_FILE, OnnxRuntime
+from xil_server.runtime.onnx_runtime import DENOISE_FILE, ENCODE_FILE, LANGUAGE_FILE, OnnxRuntime
 from xil_server.runtime.torch_runtime import TorchRuntime
 
 DEFAULT_OPSET = 17
@@ -55,6 +60,15 @@ class _Encode(nn.Module):
         return self.policy.encode(dict(zip(self.keys, obs, strict=True)))
 
 
+class _Language(nn.Module):
+    def __init__(self, language: LanguageEncoder) -> None:
+        super().__init__()
+        self.language = language
+
+    def forward(self, ids: torch.Tensor) -> torch.Tensor:
+        return self.language.embed(ids)
+
+
 class _Denoise(nn.Module):
     def __init__(self, policy: Policy) -> None:
         super().__init__()
@@ -62,6 +76,21 @@ class _Denoise(nn.Module):
 
     def forward(self, context: torch.Tensor, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
         return self.policy.denoise(context, x, level)
+
+
+def _export_language(
+    language: LanguageEncoder, ckpt: Checkpoint, out: Path, opset: int
+) -> torch.Tensor:
+    """Write ``language.onnx``; returns the example rows' embeddings (B, D)."""
+    cfg = ckpt.config.language()
+    assert cfg is not None
+    ids = torch.from_numpy(language.tokenizer.ids(example_instructions(cfg, EXAMPLE_BATCH)))
+    torch.onnx.export(
+        _Language(language), (ids,), str(out / LANGUAGE_FILE),
+        input_names=["ids"], output_names=["embedding"], opset_version=opset, dynamo=False,
+        dynamic_axes={"ids": {0: "batch"}, "embedding": {0: "batch"}},
+    )  # fmt: skip
+    return language.embed(ids)
 
 
 def _export_graphs(policy: Policy, ckpt: Checkpoint, out: Path, opset: int) -> None:
@@ -79,6 +108,9 @@ def _export_graphs(policy: Policy, ckpt: Checkpoint, out: Path, opset: int) -> N
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        if policy.language is not None:
+            keys.append(LANGUAGE_KEY)
+            obs_t = (*obs_t, _export_language(policy.language, ckpt, out, opset))
         context = policy.encode(dict(zip(keys, obs_t, strict=True)))
         torch.onnx.export(
             _Encode(policy, keys), obs_t, str(out / ENCODE_FILE),
@@ -101,12 +133,14 @@ def parity(
 ) -> dict[str, float]:
     """Max abs action difference for the same observations and noise, per step count."""
     obs = example_observations(torch_engine.meta, torch_engine.normalizer, CHECK_BATCH, seed)
+    language = torch_engine.config.language()
+    texts = None if language is None else example_instructions(language, CHECK_BATCH)
     steps = sorted({1, torch_engine.steps.default, torch_engine.steps.max})
     result = {}
     for n in steps:
         rngs = lambda: [np.random.default_rng(seed + b) for b in range(CHECK_BATCH)]  # noqa: E731
-        a = torch_engine.predict(obs, n, rngs()).actions
-        b = onnx_engine.predict(obs, n, rngs()).actions
+        a = torch_engine.predict(obs, n, rngs(), texts).actions
+        b = onnx_engine.predict(obs, n, rngs(), texts).actions
         result[f"steps_{n}"] = float(np.max(np.abs(a - b)))
     return result
 

@@ -1,7 +1,7 @@
 """The runtime-independent inference pipeline.
 
-``obs (B, T, ...) -> normalize -> runtime.encode -> sampling plan over runtime.denoise ->
-unnormalize -> clip -> actions (B, Ta, Da)``. Imports no torch.
+``obs (B, T, ...) -> normalize (+ instruction embeddings) -> runtime.encode -> sampling plan
+over runtime.denoise -> unnormalize -> clip -> actions (B, Ta, Da)``. Imports no torch.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from xil_server.checkpoint import (
     load_meta,
     load_normalizer,
 )
+from xil_server.language import LANGUAGE_KEY, InstructionEmbeddings
 from xil_server.normalization import Normalizer
 from xil_server.runtime.onnx_runtime import ENCODE_FILE
 from xil_server.samplers import make_plan, request_noise, run_plan, step_range
@@ -35,6 +36,9 @@ class Runtime(Protocol):
 
     def denoise(self, context: Any, x: np.ndarray, level: np.ndarray) -> np.ndarray:
         """x (B, Ta, Da) float32, level (B,) float32 -> prediction (B, Ta, Da) float32."""
+
+    def embed_language(self, ids: np.ndarray) -> np.ndarray:
+        """Instruction token ids (B, ...) int64 -> language embedding (B, D) float32."""
 
 
 @dataclass
@@ -50,6 +54,17 @@ class PolicyEngine:
         self.meta = meta
         self.normalizer = normalizer
         self.steps = step_range(meta.policy.head)
+        language = meta.policy.language()
+        # Embeddings depend only on the instruction: computed once per distinct one.
+        self.language = (
+            None if language is None else InstructionEmbeddings(language, runtime.embed_language)
+        )
+
+    def check_instruction(self, instruction: str) -> None:
+        """Raises InstructionError for an instruction this model cannot take; a model
+        without a language encoder takes (and ignores) any."""
+        if self.language is not None:
+            self.language.check(instruction)
 
     @property
     def spec(self):
@@ -64,8 +79,10 @@ class PolicyEngine:
         obs: Mapping[str, np.ndarray],
         steps: int | None = None,
         rngs: Sequence[np.random.Generator] | None = None,
+        instructions: Sequence[str] | None = None,
     ) -> Prediction:
-        """obs[key] (B, T, *frame_shape) as the spec declares; one generator per batch row."""
+        """obs[key] (B, T, *frame_shape) as the spec declares; one generator and, for a
+        language-conditioned model, one instruction per batch row (others ignore them)."""
         n_steps = self.steps.check(steps)
         batch = next(iter(obs.values())).shape[0]
         generators = (
@@ -75,7 +92,13 @@ class PolicyEngine:
             raise ValueError(f"{len(generators)} generators for a batch of {batch}")
         start = time.perf_counter()
         plan = make_plan(self.config.head, n_steps)
-        context = self.runtime.encode(self.normalizer.normalize_observations(obs))
+        normalized = self.normalizer.normalize_observations(obs)
+        if self.language is not None:
+            texts = list(instructions) if instructions is not None else [""] * batch
+            if len(texts) != batch:
+                raise ValueError(f"{len(texts)} instructions for a batch of {batch}")
+            normalized[LANGUAGE_KEY] = self.language(texts)
+        context = self.runtime.encode(normalized)
         noise = request_noise(generators, (self.config.chunk, self.spec.action_dim))
         x = run_plan(
             plan, lambda x_in, level: self.runtime.denoise(context, x_in, level), noise, batch

@@ -1,4 +1,5 @@
-"""The onnxruntime runtime: the two exported graphs, numpy in and out. Imports no torch."""
+"""The onnxruntime runtime: the two exported graphs (and, for a language-conditioned model,
+the instruction-embedding graph ``language.onnx``), numpy in and out. Imports no torch."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from xil_server.checkpoint import CheckpointError
 
 ENCODE_FILE = "encode.onnx"
 DENOISE_FILE = "denoise.onnx"
+LANGUAGE_FILE = "language.onnx"  # token ids (B, ...) -> language embedding (B, D)
 
 
 def session_options(threads: int | None):  # -> onnxruntime.SessionOptions
@@ -37,8 +39,9 @@ class OnnxRuntime:
                 f"{path}: an ONNX model needs onnxruntime (pip install 'xil-server[onnx]')"
             ) from None
         opts = session_options(threads)
+        optional = (LANGUAGE_FILE,) if (Path(path) / LANGUAGE_FILE).exists() else ()
         self.sessions = {}
-        for file in (ENCODE_FILE, DENOISE_FILE):
+        for file in (ENCODE_FILE, DENOISE_FILE, *optional):
             full = Path(path) / file
             if not full.is_file():
                 raise CheckpointError(f"{full}: missing")
@@ -48,11 +51,20 @@ class OnnxRuntime:
                 )
             except Exception as err:  # onnxruntime raises its own untyped errors
                 raise CheckpointError(f"{full}: not a loadable ONNX graph ({err})") from None
+        self.path = Path(path)
         self.encode_inputs = [i.name for i in self.sessions[ENCODE_FILE].get_inputs()]
 
     def encode(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         feeds = {name: np.ascontiguousarray(obs[name]) for name in self.encode_inputs}
         return self.sessions[ENCODE_FILE].run(None, feeds)[0]
+
+    def embed_language(self, ids: np.ndarray) -> np.ndarray:
+        session = self.sessions.get(LANGUAGE_FILE)
+        if session is None:
+            raise CheckpointError(
+                f"{self.path / LANGUAGE_FILE}: missing (a language model needs it)"
+            )
+        return session.run(None, {"ids": ids})[0]
 
     def denoise(self, context: np.ndarray, x: np.ndarray, level: np.ndarray) -> np.ndarray:
         feeds = {"context": context, "x": x, "level": level}

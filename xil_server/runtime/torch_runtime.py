@@ -51,13 +51,19 @@ class TorchRuntime:
     ) -> TorchRuntime:
         if threads is not None:  # process-wide in torch
             torch.set_num_threads(threads)
-        policy = Policy(ckpt.config, ckpt.spec)
+        policy = Policy(ckpt.config, ckpt.spec, pretrained=False)  # the checkpoint has them
         load_weights(policy, ckpt.weights, f"{ckpt.path}/{WEIGHTS_FILE}")
         return cls(policy, device)
 
     @torch.inference_mode()
     def encode(self, obs: Mapping[str, np.ndarray]) -> torch.Tensor:
         return self.policy.encode({k: to_tensor(v, self.device) for k, v in obs.items()})
+
+    @torch.inference_mode()
+    def embed_language(self, ids: np.ndarray) -> np.ndarray:
+        if self.policy.language is None:
+            raise ValueError("this policy has no language encoder")
+        return self.policy.language.embed(to_tensor(ids, self.device)).float().cpu().numpy()
 
     @torch.inference_mode()
     def denoise(self, context: torch.Tensor, x: np.ndarray, level: np.ndarray) -> np.ndarray:

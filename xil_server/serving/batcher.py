@@ -38,6 +38,7 @@ class Job:
     steps: int
     rng: np.random.Generator
     deadline: float | None  # time.monotonic() after which the result is useless
+    instruction: str = ""  # ignored by models without a language encoder
     enqueued: float = field(default_factory=time.monotonic)
     future: Future[Result] = field(default_factory=Future)
 
@@ -106,7 +107,8 @@ class Batcher:
             return
         try:
             obs = {k: np.concatenate([j.window[k] for j in live]) for k in live[0].window}
-            pred = self.engine.predict(obs, steps, [j.rng for j in live])
+            instructions = [j.instruction for j in live]
+            pred = self.engine.predict(obs, steps, [j.rng for j in live], instructions)
         except Exception as err:  # a model failure fails this batch, not the server
             for job in live:
                 job.future.set_exception(err)

@@ -20,6 +20,8 @@ from grpc_reflection.v1alpha import reflection
 from xil import tensors
 from xil.v1 import policy_pb2 as pb
 from xil.v1 import policy_pb2_grpc as pb_grpc
+from xil_server.config import LanguageConfig, TaskEmbeddingConfig
+from xil_server.language import InstructionError, example_instructions
 from xil_server.runtime.engine import PolicyEngine, example_observations
 from xil_server.samplers import StepRangeError
 from xil_server.serving.auth import TokenAuthInterceptor
@@ -27,7 +29,7 @@ from xil_server.serving.batcher import Batcher, Job
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.metrics import Metrics
 from xil_server.serving.sessions import Session, SessionRegistry
-from xil_server.serving.validation import RequestError, decode_frame, decode_window
+from xil_server.serving.validation import RequestError, decode_frame, decode_window, invalid
 
 log = logging.getLogger("xil.serve")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
@@ -37,6 +39,18 @@ T = TypeVar("T")
 def model_health_name(model: str) -> str:
     """Per-model name in the standard health service, e.g. ``xil.v1.PolicyService/lift``."""
     return f"{SERVICE_NAME}/{model}"
+
+
+def language_metadata(language: LanguageConfig | None) -> dict[str, str]:
+    """PolicyInfo.metadata for a language-conditioned model: ``language`` (the encoder type:
+    send an instruction) and, for a task table, ``language.instructions`` (a JSON list: the
+    only instructions it takes). Empty for other models."""
+    if language is None:
+        return {}
+    out: dict[str, str] = {"language": language.type}
+    if isinstance(language, TaskEmbeddingConfig):
+        out["language.instructions"] = json.dumps(list(language.instructions))
+    return out
 
 
 class ModelHandle:
@@ -57,6 +71,7 @@ class ModelHandle:
         pointcloud = meta.provenance.get("observation_settings", {}).get("pointcloud")
         if pointcloud:  # how the training point clouds were made: clients rebuild them so
             metadata["pointcloud"] = json.dumps(pointcloud)
+        metadata.update(language_metadata(meta.policy.language()))
         if meta.evaluation:
             metadata.update({f"evaluation.{k}": json.dumps(v) for k, v in meta.evaluation.items()})
         return pb.PolicyInfo(
@@ -79,6 +94,13 @@ class ModelHandle:
             metadata=metadata,
         )
 
+    def check_instruction(self, instruction: str) -> str:
+        try:
+            self.engine.check_instruction(instruction)
+        except InstructionError as err:
+            raise invalid(f"model {self.name!r}: {err}") from None
+        return instruction
+
     def check_steps(self, steps: int | None) -> int:
         try:
             return self.engine.steps.check(steps)
@@ -91,10 +113,12 @@ class ModelHandle:
         steps: int | None,
         rng: np.random.Generator,
         context: grpc.ServicerContext | None,
+        instruction: str = "",
     ) -> pb.ActionChunk:
         remaining = context.time_remaining() if context is not None else None
         deadline = time.monotonic() + remaining if remaining is not None else None
-        job = Job(window, self.check_steps(steps), rng, deadline)
+        steps = self.check_steps(steps)
+        job = Job(window, steps, rng, deadline, self.check_instruction(instruction))
         result = self.batcher.submit(job).result()
         return pb.ActionChunk(
             actions=tensors.encode(result.actions),
@@ -105,7 +129,9 @@ class ModelHandle:
     def warm_up(self) -> None:
         """One request at the default step count, so the first client pays no start-up cost."""
         obs = example_observations(self.engine.meta, self.engine.normalizer, 1)
-        self.predict(obs, None, np.random.default_rng(0), None)
+        language = self.engine.config.language()
+        instruction = example_instructions(language, 1)[0] if language is not None else ""
+        self.predict(obs, None, np.random.default_rng(0), None, instruction)
 
 
 class PolicyServicer(pb_grpc.PolicyServiceServicer):
@@ -212,7 +238,8 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
             steps = opts.denoising_steps if opts.HasField("denoising_steps") else None
             rng = np.random.default_rng(opts.seed if opts.HasField("seed") else None)
             self._codec(handle.name, start)
-            return pb.PredictResponse(chunk=handle.predict(window, steps, rng, context))
+            chunk = handle.predict(window, steps, rng, context, request.instruction)
+            return pb.PredictResponse(chunk=chunk)
 
         return self._unary("Predict", context, body)
 
@@ -237,8 +264,10 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
             self.sessions.touch(sid)
             try:
                 if request.HasField("reset"):
-                    handle = self.model(request.reset.options.model)
-                    session = Session(handle.engine.config.obs_history)
+                    new = self.model(request.reset.options.model)
+                    # Refused at the reset, not at every frame; a refused reset changes nothing.
+                    new.check_instruction(request.reset.instruction)
+                    handle, session = new, Session(new.engine.config.obs_history)
                     session.reset(request.reset.instruction, request.reset.options)
                     response = pb.StreamResponse(frame_index=-1, ack=True)
                 elif request.HasField("frame"):
@@ -274,7 +303,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
             return pb.StreamResponse(frame_index=session.frame_index, ack=True)
         window = session.window()
         self._codec(handle.name, start)
-        chunk = handle.predict(window, steps, rng, context)
+        chunk = handle.predict(window, steps, rng, context, session.instruction)
         return pb.StreamResponse(frame_index=session.frame_index, chunk=chunk)
 
 
