@@ -176,6 +176,27 @@ def test_dataset_row_count_mismatch(tmp_path: Path) -> None:
     assert "data/demo_0/obs/x" in message and "4 rows" in message and "5" in message, message
 
 
+def test_language_policy_trains_on_the_files_instructions(demos: Path, tmp_path: Path) -> None:
+    """Demo attributes give each demo its instruction; a default fills the others; an
+    instruction the task table lacks is refused before training, naming it."""
+    data = tmp_path / "instructed.hdf5"
+    data.write_bytes(demos.read_bytes())
+    with h5py.File(data, "a") as f:
+        f["data"]["demo_0"].attrs["language_instruction"] = "lift the cube"
+    cfg = train_config(data, steps=3, checkpoint_every=3, instruction="raise the cube")
+    encoders = [*cfg.policy.encoders, {"type": "task_embedding", "instructions": ["lift the cube"]}]
+    raw = cfg.model_dump()
+    raw["policy"]["encoders"] = encoders
+    with pytest.raises(DatasetError, match="'raise the cube' is not in this model's task table"):
+        Trainer(TrainConfig.model_validate(raw), tmp_path / "refused")
+    raw["policy"]["encoders"][-1]["instructions"] = ["lift the cube", "raise the cube"]
+    trainer = Trainer(TrainConfig.model_validate(raw), tmp_path / "run")
+    assert set(trainer.data.instructions) == {"lift the cube", "raise the cube"}
+    engine = load_engine(trainer.fit(progress=False))
+    obs = {k: v[None] for k, v in observation(engine.spec, (HISTORY,)).items()}
+    assert engine.predict(obs, 4, None, ["raise the cube"]).actions.shape == (1, CHUNK, 7)
+
+
 def test_dataset_demo_order_is_numeric(tmp_path: Path) -> None:
     file = tmp_path / "order.hdf5"
     with h5py.File(file, "w") as f:

@@ -15,6 +15,11 @@ class TrainConfig(Strict):
     task: str | None = None
     control_rate_hz: float = Field(20.0, gt=0)
     policy: PolicyConfig
+    instruction: str | None = Field(
+        None,
+        description="language-conditioned policies: the instruction of every demo the file "
+        "gives none (its own language_instruction attributes win)",
+    )
     steps: int = Field(3000, ge=1)
     batch_size: int = Field(256, ge=1)
     lr: float = Field(3e-4, gt=0)

@@ -1,6 +1,9 @@
 """Windowed demonstrations from robomimic / LIBERO-schema HDF5 files.
 
-Schema read: ``data/demo_<i>/obs/<key>`` (T, ...) and ``data/demo_<i>/actions`` (T, Da).
+Schema read: ``data/demo_<i>/obs/<key>`` (T, ...) and ``data/demo_<i>/actions`` (T, Da), and
+each demo's language instruction where the file has one: the demo's ``language_instruction``
+attribute, else the file's (LIBERO: ``data`` attribute ``problem_info``, JSON with
+``language_instruction``).
 Each sample is the observation window ending at step t (``obs_history`` frames, the first frame
 repeated before the episode starts) and the action chunk starting at t (the last action
 repeated past the episode's end). Everything is loaded into memory once; batches are gathered
@@ -11,14 +14,15 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
 
-from xil_server.config import NormalizationConfig, ObservationSpec, PolicySpec
+from xil_server.config import LanguageConfig, NormalizationConfig, ObservationSpec, PolicySpec
+from xil_server.language import InstructionError, instruction_tokenizer
 from xil_server.normalization import Normalizer
 
 
@@ -27,6 +31,17 @@ class DatasetError(ValueError):
 
 
 SETTINGS_ATTRS = ("cameras", "image_size", "depth", "pointcloud")
+
+
+def _file_instruction(data: h5py.Group) -> str:
+    """LIBERO's one instruction per file, '' when the file has none."""
+    info = data.attrs.get("problem_info")
+    if info is None:
+        return ""
+    try:
+        return str(json.loads(info).get("language_instruction", ""))
+    except (json.JSONDecodeError, AttributeError):
+        return ""
 
 
 def _demo_names(data: h5py.Group, file: Path) -> list[str]:
@@ -46,6 +61,8 @@ class DemoDataset:
     # How the recorder made the observations (cameras, image size, depth, point cloud), from
     # the file's `data` attributes; evaluation must rebuild them the same way.
     settings: dict[str, Any] = field(default_factory=dict)
+    # (N_samples,) object array: each sample's demo's instruction, '' where the file has none.
+    instructions: np.ndarray = field(default_factory=lambda: np.array([], dtype=object))
 
     @classmethod
     def load(cls, path: Path, keys: tuple[str, ...], obs_history: int, chunk: int) -> DemoDataset:
@@ -53,7 +70,7 @@ class DemoDataset:
         if not file.is_file():
             raise DatasetError(f"{file}: no such dataset file")
         obs: dict[str, list[np.ndarray]] = {k: [] for k in keys}
-        actions, obs_index, action_index = [], [], []
+        actions, obs_index, action_index, instructions = [], [], [], []
         offset = 0
         with h5py.File(file, "r") as f:
             if "data" not in f:
@@ -64,6 +81,7 @@ class DemoDataset:
                 for key in SETTINGS_ATTRS
                 if key in f["data"].attrs
             }
+            file_instruction = _file_instruction(f["data"])
             for name in names:
                 demo = f["data"][name]
                 act = np.asarray(demo["actions"], dtype=np.float32)
@@ -81,6 +99,8 @@ class DemoDataset:
                         values = values.astype(np.float32)
                     obs[key].append(values)
                 actions.append(act)
+                text = str(demo.attrs.get("language_instruction", file_instruction))
+                instructions.append(np.full(length, text, dtype=object))
                 t = np.arange(length)
                 obs_index.append(offset + np.maximum(t[:, None] + np.arange(1 - obs_history, 1), 0))
                 action_index.append(offset + np.minimum(t[:, None] + np.arange(chunk), length - 1))
@@ -92,6 +112,7 @@ class DemoDataset:
             action_index=np.concatenate(action_index),
             n_demos=len(names),
             settings=settings,
+            instructions=np.concatenate(instructions),
         )
 
     def __len__(self) -> int:
@@ -124,7 +145,23 @@ class DemoDataset:
             action_index=self.action_index,
             n_demos=self.n_demos,
             settings=self.settings,
+            instructions=self.instructions,
         )
+
+    def with_default_instruction(self, instruction: str) -> DemoDataset:
+        """A copy where samples without an instruction in the file get ``instruction``."""
+        filled = np.where(self.instructions == "", instruction, self.instructions)
+        return replace(self, instructions=filled)
+
+    def check_instructions(self, language: LanguageConfig, file: Path) -> None:
+        """Every sample's instruction is one the policy takes: refused before training."""
+        tokenizer = instruction_tokenizer(language)
+        for text in sorted(set(self.instructions)):
+            try:
+                tokenizer.check(text)
+            except InstructionError as err:
+                hint = "" if text else " (demos without an instruction: pass instruction=...)"
+                raise DatasetError(f"{file}: {err}{hint}") from None
 
     def batch(self, rows: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
         """rows (B,) -> obs[key] (B, T, *frame), actions (B, Ta, Da)."""

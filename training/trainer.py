@@ -65,15 +65,19 @@ class EMA:
 
     def __init__(self, model: torch.nn.Module, decay: float) -> None:
         self.decay = decay
+        # Frozen parameters (a CLIP tower) never change: averaging them is wasted work.
+        self.frozen = {name for name, p in model.named_parameters() if not p.requires_grad}
         self.model = copy.deepcopy(model).eval().requires_grad_(False)
 
     @torch.no_grad()
     def update(self, model: torch.nn.Module, step: int) -> None:
         # Warm-up so early steps are not dominated by the random initialisation.
         decay = min(self.decay, (1 + step) / (10 + step))
-        for ema_p, p in zip(
-            self.model.state_dict().values(), model.state_dict().values(), strict=True
+        for (name, ema_p), p in zip(
+            self.model.state_dict().items(), model.state_dict().values(), strict=True
         ):
+            if name in self.frozen:
+                continue
             if ema_p.dtype.is_floating_point:
                 ema_p.lerp_(p, 1 - decay)
             else:
@@ -139,6 +143,11 @@ class Trainer:
         raw = DemoDataset.load(
             Path(cfg.data), cfg.policy.observation_keys(), cfg.policy.obs_history, cfg.policy.chunk
         )
+        if cfg.instruction is not None:
+            raw = raw.with_default_instruction(cfg.instruction)
+        self.language = cfg.policy.language()
+        if self.language is not None:
+            raw.check_instructions(self.language, Path(cfg.data))
         self.spec = raw.spec(cfg.task, cfg.control_rate_hz)
         self.normalizer: Normalizer = raw.fit_normalizer(cfg.policy.normalization)
         self.data = raw.normalized(self.normalizer)
@@ -171,8 +180,9 @@ class Trainer:
         lr = lr_at(self.cfg, self.step)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
+        texts = list(self.data.instructions[rows]) if self.language is not None else None
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.bf16):
-            loss = self.policy.loss(obs, actions)
+            loss = self.policy.loss(obs, actions, texts)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.grad_clip)

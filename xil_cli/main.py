@@ -123,6 +123,7 @@ def _eval(args: argparse.Namespace) -> int:
         horizon=args.horizon,
         model=args.model_name,
         workers=args.workers,
+        instruction=args.instruction,
         pointcloud_cameras=[c.strip() for c in args.pointcloud_cameras.split(",") if c.strip()]
         or None,
     )
@@ -280,6 +281,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", type=Path, default=None, help="write the JSON report here")
     p.add_argument(
         "--workers", type=int, default=1, help="episodes in parallel processes (default 1)"
+    )
+    p.add_argument(
+        "--instruction", default="", help="each episode's instruction (language-conditioned models)"
     )
     p.add_argument(
         "--pointcloud-cameras",

@@ -37,8 +37,11 @@ class Policy(nn.Module):
             for encoder in encoders:
                 encoder.load_pretrained()
         self.encoders = nn.ModuleList(encoders)
-        # The config allows at most one language encoder.
-        self.language = next((e for e in encoders if isinstance(e, LanguageEncoder)), None)
+        # An index, not a second reference: a submodule attribute would put its weights in
+        # the state_dict twice. The config allows at most one language encoder.
+        self._language = next(
+            (i for i, e in enumerate(encoders) if isinstance(e, LanguageEncoder)), None
+        )
         n_tokens = sum(enc.n_tokens for enc in encoders)
         self.architecture = ARCHITECTURES.build(
             config.architecture,
@@ -49,6 +52,15 @@ class Policy(nn.Module):
             action_dim=spec.action_dim,
         )
         self.head = HEADS.build(config.head)
+
+    @property
+    def language(self) -> LanguageEncoder | None:
+        """The language encoder (also one of ``encoders``), None without language goals."""
+        if self._language is None:
+            return None
+        encoder = self.encoders[self._language]
+        assert isinstance(encoder, LanguageEncoder)
+        return encoder
 
     def with_language(
         self, obs: dict[str, torch.Tensor], instructions: Sequence[str] | None

@@ -42,6 +42,7 @@ class EvalConfig:
     horizon: int = 200
     model: str = ""
     workers: int = 1  # episodes in parallel processes
+    instruction: str = ""  # sent with each episode's reset; models without language ignore it
     # Depth cameras of a point cloud the model declares; None: the server's metadata
     # "pointcloud" (a PointCloudConfig as JSON) if it has one, else PointCloudConfig's default.
     pointcloud_cameras: list[str] | None = None
@@ -60,7 +61,7 @@ def run_episode(client: PolicyClient, env: Any, seed: int, cfg: EvalConfig) -> d
     obs = reset(env, seed)
     latencies: list[float] = []
     steps, success = 0, False
-    with client.session(steps=cfg.denoising_steps, seed=seed) as session:
+    with client.session(cfg.instruction, steps=cfg.denoising_steps, seed=seed) as session:
         while steps < cfg.horizon and not success:
             start = time.perf_counter()
             chunk = session.step(obs)
