@@ -4,6 +4,7 @@ way from the wire through both runtimes (the contract tests cover the rest)."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
@@ -37,6 +38,7 @@ from xil_server.export.onnx import export_model
 from xil_server.language import LANGUAGE_KEY, InstructionError, example_instructions
 from xil_server.policy import Policy
 from xil_server.runtime.engine import PolicyEngine, load_engine
+from xil_server.runtime.onnx_runtime import LANGUAGE_FILE
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.process import spawn_server
 from xil_server.serving.service import PolicyServer
@@ -160,7 +162,7 @@ def test_hf_tokenizer_file(tmp_path: Path) -> None:
     try:
         from tokenizers import Tokenizer, models, pre_tokenizers
     except ImportError:
-        with pytest.raises(InstructionError, match=r"needs the tokenizers package.*\[language\]"):
+        with pytest.raises(CheckpointError, match=r"needs the tokenizers package.*\[language\]"):
             clip_encoder(cfg).tokenizer  # noqa: B018
         return
     vocab = {"<pad>": 0, "pick": 1, "up": 2, "<eot>": 258}
@@ -325,12 +327,28 @@ def clip_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_model(tmp_path_factory.mktemp("models") / "clip", language_config(CLIP))
 
 
+@pytest.fixture(scope="module")
+def clip_export(clip_model: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("export") / "clip-onnx"
+    export_model(clip_model, out)
+    return out
+
+
+def test_an_export_without_its_language_graph_is_refused(clip_export: Path, tmp_path: Path) -> None:
+    broken = tmp_path / "broken"
+    shutil.copytree(clip_export, broken)
+    (broken / LANGUAGE_FILE).unlink()
+    with pytest.raises(
+        CheckpointError, match=r"language\.onnx: missing \(the model takes instructions\)"
+    ):
+        load_engine(broken)
+
+
 def test_torch_free_onnx_server_gives_the_same_actions_for_an_instruction(
-    clip_model: Path, tmp_path: Path
+    clip_model: Path, clip_export: Path
 ) -> None:
-    export_model(clip_model, tmp_path / "onnx")
     proc, target = spawn_server(
-        ["--model", str(tmp_path / "onnx"), "--port", "0", "--name", "clip"],
+        ["--model", str(clip_export), "--port", "0", "--name", "clip"],
         launcher=("-c", BLOCK_TORCH),
         timeout_s=60,
         cwd=ROOT,

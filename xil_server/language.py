@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from xil_server.checkpoint import CheckpointError
 from xil_server.config import BYTE_VOCAB, ClipTextConfig, LanguageConfig, TaskEmbeddingConfig
 
 # The encode graph's input (and the policy's obs key) carrying the language embedding (B, D).
@@ -96,16 +97,17 @@ class ClipTokenizer:
 
 
 def _hf_tokenizer(file: Path) -> Callable[[str], list[int]]:
-    """A local ``tokenizer.json`` (CLIP's adds SOT/EOT itself). Never downloads."""
+    """A local ``tokenizer.json`` (CLIP's adds SOT/EOT itself). Never downloads. A missing
+    file or package is a CheckpointError: it is a model file that cannot be loaded."""
     try:
         from tokenizers import Tokenizer
     except ImportError:
-        raise InstructionError(
+        raise CheckpointError(
             f"clip tokenizer {file} needs the tokenizers package "
             "(pip install 'xil-server[language]')"
         ) from None
     if not file.is_file():
-        raise InstructionError(f"clip tokenizer {file}: no such file")
+        raise CheckpointError(f"clip tokenizer {file}: no such file")
     tokenizer: Any = Tokenizer.from_file(str(file))
     tokenizer.no_padding()
     tokenizer.no_truncation()  # ClipTokenizer refuses over-long instructions itself

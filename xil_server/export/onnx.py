@@ -5,11 +5,11 @@ The exported directory holds ``encode.onnx`` (observations -> context), ``denois
 spec and provenance plus an ``export`` record: opset, tolerance, measured parity) and
 ``normalizer.safetensors``. A language-conditioned model also gets ``language.onnx``
 (instruction token ids -> language embedding, run once per distinct instruction), and its
-encode graph takes that embedding as one more input. Every graph has a dynamic batch axis. Before anything is written
-the exporter runs the torch and onnxruntime engines on the same observations and the same
-noise, at 1, the default and the maximum number of steps, and at a batch size other than the
-example's (dynamic axes can be frozen silently), with one instruction per row where the model
-takes instructions, and refuses above the tolerance.
+encode graph takes that embedding as one more input. Every graph has a dynamic batch axis.
+Before anything is written the exporter runs the torch and onnxruntime engines on the same
+observations and the same noise, at 1, the default and the maximum number of steps, and at a
+batch size other than the example's (dynamic axes can be frozen silently), with one
+instruction per row where the model takes instructions, and refuses above the tolerance.
 """
 
 from __future__ import annotations
@@ -78,13 +78,10 @@ class _Denoise(nn.Module):
         return self.policy.denoise(context, x, level)
 
 
-def _export_language(
-    language: LanguageEncoder, ckpt: Checkpoint, out: Path, opset: int
-) -> torch.Tensor:
+def _export_language(language: LanguageEncoder, out: Path, opset: int) -> torch.Tensor:
     """Write ``language.onnx``; returns the example rows' embeddings (B, D)."""
-    cfg = ckpt.config.language()
-    assert cfg is not None
-    ids = torch.from_numpy(language.tokenizer.ids(example_instructions(cfg, EXAMPLE_BATCH)))
+    texts = example_instructions(language.cfg, EXAMPLE_BATCH)
+    ids = torch.from_numpy(language.tokenizer.ids(texts))
     torch.onnx.export(
         _Language(language), (ids,), str(out / LANGUAGE_FILE),
         input_names=["ids"], output_names=["embedding"], opset_version=opset, dynamo=False,
@@ -110,7 +107,7 @@ def _export_graphs(policy: Policy, ckpt: Checkpoint, out: Path, opset: int) -> N
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         if policy.language is not None:
             keys.append(LANGUAGE_KEY)
-            obs_t = (*obs_t, _export_language(policy.language, ckpt, out, opset))
+            obs_t = (*obs_t, _export_language(policy.language, out, opset))
         context = policy.encode(dict(zip(keys, obs_t, strict=True)))
         torch.onnx.export(
             _Encode(policy, keys), obs_t, str(out / ENCODE_FILE),

@@ -24,7 +24,7 @@ from xil_server.checkpoint import (
 )
 from xil_server.language import LANGUAGE_KEY, InstructionEmbeddings
 from xil_server.normalization import Normalizer
-from xil_server.runtime.onnx_runtime import ENCODE_FILE
+from xil_server.runtime.onnx_runtime import ENCODE_FILE, LANGUAGE_FILE
 from xil_server.samplers import make_plan, request_noise, run_plan, step_range
 
 
@@ -138,6 +138,8 @@ def load_engine(path: Path, device: str = "cpu", threads: int | None = None) -> 
         from xil_server.runtime.onnx_runtime import OnnxRuntime
 
         meta = load_meta(path)
+        if meta.policy.language() is not None and not (path / LANGUAGE_FILE).is_file():
+            raise CheckpointError(f"{path / LANGUAGE_FILE}: missing (the model takes instructions)")
         normalizer = load_normalizer(path, meta.spec)
         return PolicyEngine(OnnxRuntime(path, threads), meta, normalizer)
     if (path / WEIGHTS_FILE).exists():
