@@ -42,6 +42,7 @@ def selective_scan(
     hs = torch.stack(states, dim=1)  # (B, N, E, S)
     return torch.einsum("bnes,bns->bne", hs, c)
 
+
 class Mamba(nn.Module):
     def __init__(self, cfg: MambaConfig, dim: int) -> None:
         super().__init__()
