@@ -94,7 +94,6 @@ class _ScanFunction(torch.autograd.Function):
         return dtx * dt, ddt + dtx * x, da, db, dc
 
 
-
 class Mamba(nn.Module):
     def __init__(self, cfg: MambaConfig, dim: int) -> None:
         super().__init__()
