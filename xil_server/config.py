@@ -70,6 +70,12 @@ class ResNetEncoderConfig(Strict):
         False,
         description="FiLM-ResNet: condition each stage on the policy's language encoder",
     )
+    crop_pad: int = Field(
+        0,
+        ge=0,
+        description="training only: pad each image by this many pixels (edge values) and "
+        "crop it back at a random offset, per image (DrQ-style random shift); 0 is off",
+    )
 
 
 class _PointCloudBase(Strict):

@@ -14,6 +14,7 @@ FiLM layers live beside the trunk, not in it, so the trunk keeps torchvision's n
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from xil_server.config import PolicySpec, ResNetEncoderConfig
@@ -99,6 +100,21 @@ class FiLM(nn.Module):
         return x * (1 + gamma) + beta
 
 
+def random_shift(x: torch.Tensor, pad: int) -> torch.Tensor:
+    """x (N, C, H, W) -> (N, C, H, W): each image padded by ``pad`` (edge values) and cropped
+    back at its own random offset in [0, 2 pad]^2 -- a random crop that keeps the size, so
+    the trunk and the exported graph see the same shapes with and without it."""
+    n, _, h, w = x.shape
+    padded = F.pad(x, (pad, pad, pad, pad), mode="replicate")
+    dy = torch.randint(0, 2 * pad + 1, (n, 1, 1), device=x.device)
+    dx = torch.randint(0, 2 * pad + 1, (n, 1, 1), device=x.device)
+    rows = (torch.arange(h, device=x.device).view(1, h, 1) + dy).expand(n, h, w)
+    cols = (torch.arange(w, device=x.device).view(1, 1, w) + dx).expand(n, h, w)
+    flat = (rows * (w + 2 * pad) + cols).flatten(1)  # (N, H*W) indices into the padded image
+    out = padded.flatten(2).gather(2, flat[:, None, :].expand(-1, x.shape[1], -1))
+    return out.view_as(x)
+
+
 class ResNetEncoder(ObservationEncoder):
     """obs[camera] (B, T, H, W, 3) uint8 -> (B, T * n_cameras, D), frame-major."""
 
@@ -110,6 +126,7 @@ class ResNetEncoder(ObservationEncoder):
     ) -> None:
         super().__init__()
         self.keys = list(cfg.keys)
+        self.crop_pad = cfg.crop_pad
         for key in self.keys:
             shape = spec.observation(key).shape
             if len(shape) != 3 or shape[-1] != 3:
@@ -131,6 +148,8 @@ class ResNetEncoder(ObservationEncoder):
             image = obs[key]
             b, t = image.shape[:2]
             x = image.reshape(b * t, *image.shape[2:]).permute(0, 3, 1, 2).float() / 255.0
+            if self.training and self.crop_pad:
+                x = random_shift(x, self.crop_pad)
             j = 0 if len(self.trunks) == 1 else i
             film, cond = None, None
             if self.films is not None:  # the language embedding (B, D), once per frame
