@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -125,3 +126,18 @@ def test_sweep_table_merges_rows_of_several_sweeps(tmp_path: Path) -> None:
     )  # fmt: skip
     assert twice.returncode != 0 and "already in an earlier file" in twice.stderr
     assert not (tmp_path / "u.md").exists()
+
+
+def test_an_interrupted_cell_resumes_from_its_checkpoint(demos: Path, tmp_path: Path) -> None:
+    cfg = tiny(demos, tmp_path / "sweep", ["head=bc"])
+    cfg.overrides += ["steps=4", "checkpoint_every=2"]
+    (cell,) = run_sweep(cfg, progress=False)
+    assert cell["resumed_at_step"] == 0
+    run = tmp_path / "sweep" / cell["cell"]
+    # As if killed after the step-2 checkpoint: no final model, no evaluation yet.
+    for gone in ("eval.json", "model/model.safetensors"):
+        (run / gone).unlink()
+    shutil.rmtree(run / "checkpoints" / "step_000004")
+    (again,) = run_sweep(cfg, progress=False)
+    assert again["resumed_at_step"] == 2 and again["train_steps"] == 4
+    assert (run / "model" / "model.safetensors").is_file()

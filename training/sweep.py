@@ -6,7 +6,8 @@ An axis is ``NAME=V1,V2,...``. The names ``encoder``, ``backbone``, ``architectu
 ``policy.backbone`` with ``{"type": "mamba"}``, so member-specific fields take their
 defaults); any other name is a dotted config field whose values are JSON
 (``policy.dim=64,128``). Finished cells are skipped when the sweep is run again, so an
-interrupted sweep continues where it stopped.
+interrupted sweep continues where it stopped; a cell interrupted while training resumes
+from its latest checkpoint.
 
 Output directory::
 
@@ -28,7 +29,7 @@ from typing import Any
 
 from clients.sim.evaluate import EvalConfig, evaluate
 from training.config import TrainConfig, load_train_config
-from training.trainer import Trainer
+from training.trainer import Trainer, latest_checkpoint
 from xil_server.config import parse_value, set_override
 from xil_server.runtime.engine import load_engine
 from xil_server.serving.config import ServerConfig
@@ -97,6 +98,10 @@ def run_cell(cfg: SweepConfig, values: tuple[Any, ...], progress: bool) -> dict[
     train_cfg = cell_config(cfg, values)
     start = time.perf_counter()
     trainer = Trainer(train_cfg, run, command=cfg.command)
+    resumed = latest_checkpoint(run)  # an interrupted cell continues from its last checkpoint
+    if resumed is not None:
+        trainer.resume(resumed)
+    resumed_at = trainer.step
     model = trainer.fit(progress=progress)
     train_s = time.perf_counter() - start
     server = PolicyServer({name: load_engine(model)}, ServerConfig(port=0)).start()
@@ -128,7 +133,8 @@ def run_cell(cfg: SweepConfig, values: tuple[Any, ...], progress: bool) -> dict[
         "train_steps": train_cfg.steps,
         "batch_size": train_cfg.batch_size,
         "seed_start": cfg.seed_start,
-        "train_s": round(train_s, 1),
+        "train_s": round(train_s, 1),  # of this run only, when it resumed
+        "resumed_at_step": resumed_at,
     }
     report_file.write_text(json.dumps(report, indent=2) + "\n")
     return report["sweep"]
