@@ -12,7 +12,7 @@ import pytest
 
 from tests.conftest import ROOT
 from training.demos import record_demos
-from training.sweep import Axis, SweepConfig, cell_config, run_sweep
+from training.sweep import Axis, SweepConfig, cell_config, run_sweep, train_seconds
 from xil_server.checkpoint import read_json
 
 
@@ -141,3 +141,11 @@ def test_an_interrupted_cell_resumes_from_its_checkpoint(demos: Path, tmp_path: 
     (again,) = run_sweep(cfg, progress=False)
     assert again["resumed_at_step"] == 2 and again["train_steps"] == 4
     assert (run / "model" / "model.safetensors").is_file()
+
+
+def test_train_time_sums_every_run_of_a_resumed_cell(tmp_path: Path) -> None:
+    lines = [
+        {"step": s, "elapsed_s": e} for s, e in [(1, 1.0), (2, 2.0), (3, 3.0), (3, 0.5), (4, 1.5)]
+    ]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    assert train_seconds(tmp_path) == 4.5  # 3.0 before the restart, 1.5 after

@@ -22,13 +22,13 @@ from __future__ import annotations
 import copy
 import itertools
 import json
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from clients.sim.evaluate import EvalConfig, evaluate
 from training.config import TrainConfig, load_train_config
+from training.tables import write_table
 from training.trainer import Trainer, latest_checkpoint
 from xil_server.config import parse_value, set_override
 from xil_server.runtime.engine import load_engine
@@ -89,21 +89,32 @@ def cell_config(cfg: SweepConfig, values: tuple[Any, ...]) -> TrainConfig:
     return train.model_copy(update={"name": cell_name(cfg.axes, values)})
 
 
+def train_seconds(run: Path) -> float:
+    """Wall time a cell spent training, over every run that trained it: ``elapsed_s`` in
+    metrics.jsonl restarts at 0 when a run resumes, so sum each run's last value."""
+    total, last = 0.0, 0.0
+    for line in (run / "metrics.jsonl").read_text().splitlines():
+        elapsed = float(json.loads(line)["elapsed_s"])
+        if elapsed < last:  # a new run started
+            total += last
+        last = elapsed
+    return round(total + last, 1)
+
+
 def run_cell(cfg: SweepConfig, values: tuple[Any, ...], progress: bool) -> dict[str, Any]:
     name = cell_name(cfg.axes, values)
     run = cfg.out / name
     report_file = run / "eval.json"
     if report_file.is_file():  # done in an earlier run of the sweep
-        return json.loads(report_file.read_text())["sweep"]
+        record: dict[str, Any] = json.loads(report_file.read_text())["sweep"]
+        return {**record, "train_s": train_seconds(run)}
     train_cfg = cell_config(cfg, values)
-    start = time.perf_counter()
     trainer = Trainer(train_cfg, run, command=cfg.command)
     resumed = latest_checkpoint(run)  # an interrupted cell continues from its last checkpoint
     if resumed is not None:
         trainer.resume(resumed)
     resumed_at = trainer.step
     model = trainer.fit(progress=progress)
-    train_s = time.perf_counter() - start
     server = PolicyServer({name: load_engine(model)}, ServerConfig(port=0)).start()
     try:
         report = evaluate(
@@ -133,78 +144,11 @@ def run_cell(cfg: SweepConfig, values: tuple[Any, ...], progress: bool) -> dict[
         "train_steps": train_cfg.steps,
         "batch_size": train_cfg.batch_size,
         "seed_start": cfg.seed_start,
-        "train_s": round(train_s, 1),  # of this run only, when it resumed
+        "train_s": train_seconds(run),
         "resumed_at_step": resumed_at,
     }
     report_file.write_text(json.dumps(report, indent=2) + "\n")
     return report["sweep"]
-
-
-def _ordered(values: list[Any]) -> list[Any]:
-    return list(dict.fromkeys(values))  # first appearance order, no repeats
-
-
-def markdown(cells: list[dict[str, Any]], commands: list[str]) -> str:
-    """The comparison table: rows the first axis, columns the second (one row per cell
-    for other grids), then one line per cell with its size, training and latency."""
-
-    def fmt(c: dict[str, Any]) -> str:
-        lo, hi = c["success_ci95"]
-        return f"{100 * c['success_rate']:.0f} % ({100 * lo:.0f}-{100 * hi:.0f})"
-
-    names = _ordered([n for c in cells for n in c["axes"]])
-    seeds = _ordered([(c["episodes"], c.get("seed_start")) for c in cells])
-    about = " or ".join(f"{n} seeds" + (f" from {s}" if s is not None else "") for n, s in seeds)
-    lines = [f"Success over {about} (95 % Wilson CI).", ""]
-    by = {tuple(c["axes"].get(n) for n in names): c for c in cells}
-    if len(names) == 2:
-        rows = _ordered([c["axes"][names[0]] for c in cells])
-        cols = _ordered([c["axes"][names[1]] for c in cells])
-        lines.append(f"| {names[0]} \\\\ {names[1]} | " + " | ".join(map(str, cols)) + " |")
-        lines.append("|---" * (len(cols) + 1) + "|")
-        for r in rows:
-            row = [fmt(by[(r, c)]) if (r, c) in by else "-" for c in cols]
-            lines.append(f"| {r} | " + " | ".join(row) + " |")
-    else:
-        lines.append("| " + " | ".join(names) + " | success |")
-        lines.append("|---" * (len(names) + 1) + "|")
-        for c in cells:
-            lines.append("| " + " | ".join(str(c["axes"][n]) for n in names) + f" | {fmt(c)} |")
-    lines += ["", "| cell | parameters | train steps | batch | train time | mean length | p50 latency |",
-              "|---|---|---|---|---|---|---|"]  # fmt: skip
-    for c in cells:
-        lines.append(
-            f"| {c['cell']} | {c['parameters']:,} | {c['train_steps']} | "
-            f"{c.get('batch_size', '-')} | {c['train_s']:.0f} s "
-            f"| {c['mean_episode_length']:.1f} | {c['latency_p50_ms']:.1f} ms |"
-        )
-    lines.append("")
-    lines += [f"Command: `{command}`" for command in commands]
-    lines.append("")
-    return "\n".join(lines)
-
-
-def write_table(out: Path, cells: list[dict[str, Any]], commands: list[str]) -> None:
-    """``out``.json (commands + cells) and ``out``.md, the table."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    record = {"commands": commands, "cells": cells}
-    out.with_suffix(".json").write_text(json.dumps(record, indent=2) + "\n")
-    out.with_suffix(".md").write_text(markdown(cells, commands))
-
-
-def merge_results(files: list[Path]) -> tuple[list[dict[str, Any]], list[str]]:
-    """Cells and commands of several sweeps' results.json, in order; a cell that appears
-    twice is refused (which run's number would the table show?)."""
-    cells: list[dict[str, Any]] = []
-    commands: list[str] = []
-    for f in files:
-        record = json.loads(Path(f).read_text())
-        commands += record.get("commands") or [record["command"]]
-        for c in record["cells"]:
-            if any(c["cell"] == seen["cell"] for seen in cells):
-                raise ValueError(f"{f}: cell {c['cell']!r} is already in an earlier file")
-            cells.append(c)
-    return cells, commands
 
 
 def run_sweep(cfg: SweepConfig, progress: bool = True) -> list[dict[str, Any]]:

@@ -160,7 +160,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _sweep_table(args: argparse.Namespace) -> int:
-    from training.sweep import merge_results, write_table
+    from training.tables import merge_results, write_table
 
     cells, commands = merge_results(args.results)
     write_table(args.out, cells, commands)
