@@ -12,7 +12,8 @@ import pytest
 
 from tests.conftest import ROOT
 from training.demos import record_demos
-from training.sweep import Axis, SweepConfig, cell_config, run_sweep, train_seconds
+from training.sweep import Axis, SweepConfig, cell_config, run_sweep
+from training.tables import merge_results, train_seconds
 from xil_server.checkpoint import read_json
 
 
@@ -69,6 +70,8 @@ def test_sweep_trains_evaluates_and_tabulates(demos: Path, tmp_path: Path) -> No
     assert "| backbone \\\\ head | bc | rf |" in table
     assert "| mamba |" in table and "Command: `xil sweep (test)`" in table
     assert json.loads((tmp_path / "sweep" / "results.json").read_text())["cells"] == cells
+    # A sweep directory tabulates its finished cells, command included (from provenance).
+    assert merge_results([tmp_path / "sweep"]) == (cells, ["xil sweep (test)"])
     # Run again: finished cells are reused, not retrained.
     stamp = (tmp_path / "sweep" / cells[0]["cell"] / "eval.json").stat().st_mtime_ns
     assert run_sweep(cfg, progress=False) == cells

@@ -28,7 +28,7 @@ from typing import Any
 
 from clients.sim.evaluate import EvalConfig, evaluate
 from training.config import TrainConfig, load_train_config
-from training.tables import write_table
+from training.tables import train_seconds, write_table
 from training.trainer import Trainer, latest_checkpoint
 from xil_server.config import parse_value, set_override
 from xil_server.runtime.engine import load_engine
@@ -87,18 +87,6 @@ def cell_config(cfg: SweepConfig, values: tuple[Any, ...]) -> TrainConfig:
             set_override(raw, key, v)
     train = load_train_config(raw, cfg.overrides)
     return train.model_copy(update={"name": cell_name(cfg.axes, values)})
-
-
-def train_seconds(run: Path) -> float:
-    """Wall time a cell spent training, over every run that trained it: ``elapsed_s`` in
-    metrics.jsonl restarts at 0 when a run resumes, so sum each run's last value."""
-    total, last = 0.0, 0.0
-    for line in (run / "metrics.jsonl").read_text().splitlines():
-        elapsed = float(json.loads(line)["elapsed_s"])
-        if elapsed < last:  # a new run started
-            total += last
-        last = elapsed
-    return round(total + last, 1)
 
 
 def run_cell(cfg: SweepConfig, values: tuple[Any, ...], progress: bool) -> dict[str, Any]:

@@ -60,16 +60,50 @@ def write_table(out: Path, cells: list[dict[str, Any]], commands: list[str]) -> 
     out.with_suffix(".md").write_text(markdown(cells, commands))
 
 
-def merge_results(files: list[Path]) -> tuple[list[dict[str, Any]], list[str]]:
-    """Cells and commands of several sweeps' results.json, in order; a cell that appears
-    twice is refused (which run's number would the table show?)."""
+def train_seconds(run: Path) -> float:
+    """Wall time a cell spent training, over every run that trained it: ``elapsed_s`` in
+    metrics.jsonl restarts at 0 when a run resumes, so sum each run's last value."""
+    total, last = 0.0, 0.0
+    for line in (run / "metrics.jsonl").read_text().splitlines():
+        elapsed = float(json.loads(line)["elapsed_s"])
+        if elapsed < last:  # a new run started
+            total += last
+        last = elapsed
+    return round(total + last, 1)
+
+
+def finished_cells(out: Path) -> tuple[list[dict[str, Any]], list[str]]:
+    """The cells of a sweep directory that are evaluated (``<cell>/eval.json``), in the
+    order they finished, and the sweep command from their checkpoints' provenance: a table
+    of a sweep that is still running, or was stopped."""
+    reports = sorted(Path(out).glob("*/eval.json"), key=lambda f: f.stat().st_mtime)
+    cells, commands = [], []
+    for report in reports:
+        run = report.parent
+        record = json.loads(report.read_text())["sweep"]
+        cells.append({**record, "train_s": train_seconds(run)})
+        config = json.loads((run / "model" / "config.json").read_text())
+        commands.append(config.get("provenance", {}).get("command", f"(sweep in {out})"))
+    return cells, list(dict.fromkeys(commands))
+
+
+def merge_results(paths: list[Path]) -> tuple[list[dict[str, Any]], list[str]]:
+    """Cells and commands of several sweeps, in order: each path a results.json or a sweep
+    directory (its finished cells). A cell that appears twice is refused (which run's
+    number would the table show?)."""
     cells: list[dict[str, Any]] = []
     commands: list[str] = []
-    for f in files:
-        record = json.loads(Path(f).read_text())
-        commands += record.get("commands") or [record["command"]]
-        for c in record["cells"]:
+    for path in map(Path, paths):
+        if path.is_dir():
+            found, cmds = finished_cells(path)
+        else:
+            record = json.loads(path.read_text())
+            found, cmds = record["cells"], record.get("commands") or [record["command"]]
+        if not found:
+            raise ValueError(f"{path}: no finished cells")
+        commands += cmds
+        for c in found:
             if any(c["cell"] == seen["cell"] for seen in cells):
-                raise ValueError(f"{f}: cell {c['cell']!r} is already in an earlier file")
+                raise ValueError(f"{path}: cell {c['cell']!r} is already in an earlier file")
             cells.append(c)
     return cells, commands

@@ -313,8 +313,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_sweep)
 
-    p = sub.add_parser("sweep-table", help="one table from several sweeps' results.json")
-    p.add_argument("results", type=Path, nargs="+", help="results.json files, in row order")
+    p = sub.add_parser("sweep-table", help="one table from several sweeps")
+    p.add_argument(
+        "results",
+        type=Path,
+        nargs="+",
+        help="results.json files or sweep directories (their finished cells), in row order",
+    )
     p.add_argument("--out", type=Path, required=True, help="writes OUT.md and OUT.json")
     p.set_defaults(func=_sweep_table)
 
