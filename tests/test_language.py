@@ -3,9 +3,7 @@ way from the wire through both runtimes (the contract tests cover the rest)."""
 
 from __future__ import annotations
 
-import os
 import shutil
-import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 from typing import cast
@@ -21,14 +19,13 @@ from clients.client import PolicyClient, PolicyError
 from tests.conftest import (
     ENCODER_CASES,
     ENCODER_EXAMPLES,
-    ROOT,
     SPEC,
     VISION_SPEC,
     observation,
     tiny_config,
     write_model,
 )
-from tests.test_onnx import BLOCK_TORCH
+from tests.test_onnx import spawn_torch_free_server
 from xil_server.checkpoint import CheckpointError
 from xil_server.config import ClipTextConfig, PolicyConfig
 from xil_server.encoders import ENCODERS
@@ -40,7 +37,6 @@ from xil_server.policy import Policy
 from xil_server.runtime.engine import PolicyEngine, load_engine
 from xil_server.runtime.onnx_runtime import LANGUAGE_FILE
 from xil_server.serving.config import ServerConfig
-from xil_server.serving.process import spawn_server
 from xil_server.serving.service import PolicyServer
 
 STATE = ENCODER_EXAMPLES["state"]
@@ -347,15 +343,7 @@ def test_an_export_without_its_language_graph_is_refused(clip_export: Path, tmp_
 def test_torch_free_onnx_server_gives_the_same_actions_for_an_instruction(
     clip_model: Path, clip_export: Path
 ) -> None:
-    proc, target = spawn_server(
-        ["--model", str(clip_export), "--port", "0", "--name", "clip"],
-        launcher=("-c", BLOCK_TORCH),
-        timeout_s=60,
-        cwd=ROOT,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-    )
+    proc, target = spawn_torch_free_server(clip_export, "clip")
     torch_engine = load_engine(clip_model)
     window, frame = observation(SPEC, (2,), seed=1), observation(SPEC, seed=2)
     try:

@@ -93,10 +93,10 @@ def exported(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
     return out
 
 
-@pytest.fixture(scope="module")
-def torch_free_server(exported: Path) -> Iterator[str]:
-    proc, target = spawn_server(
-        ["--model", str(exported), "--port", "0", "--name", "tiny"],
+def spawn_torch_free_server(model: Path, name: str) -> tuple[subprocess.Popen[bytes], str]:
+    """``xil serve --model MODEL`` in a subprocess where importing torch fails."""
+    return spawn_server(
+        ["--model", str(model), "--port", "0", "--name", name],
         launcher=("-c", BLOCK_TORCH),
         timeout_s=60,
         cwd=ROOT,
@@ -104,6 +104,11 @@ def torch_free_server(exported: Path) -> Iterator[str]:
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
     )
+
+
+@pytest.fixture(scope="module")
+def torch_free_server(exported: Path) -> Iterator[str]:
+    proc, target = spawn_torch_free_server(exported, "tiny")
     yield target
     proc.terminate()
     assert proc.wait(timeout=30) == 0
