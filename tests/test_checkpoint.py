@@ -323,10 +323,16 @@ def test_load_engine_on_empty_directory(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- dtypes and shapes
 
 
-def test_weights_in_bfloat16_fail_with_checkpoint_error(model_dir: Path) -> None:
+@pytest.mark.parametrize("with_ml_dtypes", [False, True])
+def test_weights_in_bfloat16_fail_with_checkpoint_error(
+    model_dir: Path, with_ml_dtypes: bool
+) -> None:
+    """The error is the same whether or not ml_dtypes (imported by onnx) taught numpy bfloat16."""
     import torch
     from safetensors.torch import save_file as save_torch
 
+    if with_ml_dtypes:
+        pytest.importorskip("ml_dtypes")
     file = model_dir / WEIGHTS_FILE
     tensors = {k: torch.from_numpy(v).to(torch.bfloat16) for k, v in load_file(str(file)).items()}
     save_torch(tensors, str(file))

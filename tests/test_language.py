@@ -37,6 +37,7 @@ from xil_server.policy import Policy
 from xil_server.runtime.engine import PolicyEngine, load_engine
 from xil_server.runtime.onnx_runtime import LANGUAGE_FILE
 from xil_server.serving.config import ServerConfig
+from xil_server.serving.server import load_engine_for
 from xil_server.serving.service import PolicyServer
 
 STATE = ENCODER_EXAMPLES["state"]
@@ -139,6 +140,17 @@ def test_embeddings_are_computed_once_per_instruction(tiny_task_engine: PolicyEn
     for _ in range(3):  # e.g. one session's chunks, every row's instruction seen before
         engine.predict(obs, 4, None, [KNOWN[0], KNOWN[1], KNOWN[0]])
     assert calls == [2]
+
+
+def test_the_server_config_bounds_the_instruction_cache(tiny_task_model: Path) -> None:
+    """``instruction_cache`` distinct instructions are kept; the least recently used goes."""
+    engine = load_engine_for(tiny_task_model, ServerConfig(instruction_cache=2))
+    assert engine.language is not None
+    cache = engine.language
+    obs = observation(SPEC, (1, 2))
+    for text in (KNOWN[0], KNOWN[1], KNOWN[0], KNOWN[2]):
+        engine.predict(obs, 1, None, [text])
+    assert list(cache._cache) == [KNOWN[0], KNOWN[2]]
 
 
 def test_clip_refuses_an_instruction_longer_than_its_context() -> None:

@@ -4,6 +4,8 @@ that survives a server restart."""
 
 from __future__ import annotations
 
+import functools
+import re
 import signal
 import socket
 import subprocess
@@ -201,6 +203,30 @@ def test_invalid_server_config_is_refused_with_the_field(flag: list[str], fragme
     )  # fmt: skip
     assert out.returncode == 2
     assert fragment in out.stderr, out.stderr
+
+
+def documented_server_defaults() -> dict[str, float]:
+    """README's server-config table, the rows whose defaults are plain numbers:
+    ``| `a` / `b` (`--flag`) | 1 / 2 | ...`` -> {"a": 1.0, "b": 2.0}."""
+    out: dict[str, float] = {}
+    for line in (ROOT / "README.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) != 3 or not cells[0].startswith("`"):
+            continue
+        names = re.findall(r"`([a-z_.]+)`", cells[0].split("(")[0])
+        values = cells[1].split(" / ")
+        if len(names) == len(values) and all(re.fullmatch(r"[0-9.]+", v) for v in values):
+            out.update(zip(names, map(float, values), strict=True))
+    return out
+
+
+def test_readme_server_defaults_are_the_real_defaults() -> None:
+    documented = documented_server_defaults()
+    assert {"threads", "batching.max_wait_ms", "sessions.max_sessions"} <= set(documented)
+    config = ServerConfig()
+    for name, value in documented.items():
+        real = functools.reduce(getattr, name.split("."), config)
+        assert real == value, f"README says {name} defaults to {value}, ServerConfig has {real}"
 
 
 # --------------------------------------------------------------------------- TLS

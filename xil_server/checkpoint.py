@@ -135,12 +135,22 @@ def load_tensors(file: Path) -> dict[str, np.ndarray]:
     if not file.is_file():
         raise CheckpointError(f"{file}: missing")
     try:
-        return load_file(str(file))
+        tensors = load_file(str(file))
     except (SafetensorError, OSError, ValueError, TypeError) as err:
-        # TypeError: a dtype numpy cannot represent (e.g. bfloat16 weights).
+        # TypeError: a dtype plain numpy cannot represent (e.g. bfloat16 weights).
         raise CheckpointError(
             f"{file}: corrupt, not a safetensors file, or a dtype numpy cannot load ({err})"
         ) from None
+    # Once ml_dtypes is imported (onnx imports it), numpy does load bfloat16 and float8, as
+    # opaque kind-"V" arrays that torch and the normalizer cannot use: refuse them by name here,
+    # so the error does not depend on what else the process imported.
+    for name, array in tensors.items():
+        if array.dtype.kind not in "fiub":
+            raise CheckpointError(
+                f"{file}: tensor {name!r} has dtype {array.dtype.name}; expected float16, "
+                "float32, float64, an integer or bool dtype"
+            )
+    return tensors
 
 
 def load_normalizer(path: Path, spec: PolicySpec) -> Normalizer:

@@ -124,6 +124,9 @@ def example_instructions(cfg: LanguageConfig, n: int) -> list[str]:
     return [pool[i % len(pool)] for i in range(n)]
 
 
+DEFAULT_INSTRUCTION_CACHE = 1024  # distinct instructions kept per model (ServerConfig field)
+
+
 class InstructionEmbeddings:
     """instruction -> embedding (D,), computed with ``embed`` (token ids (B, ...) ->
     (B, D) float32) once per distinct instruction; beyond ``capacity`` distinct
@@ -134,7 +137,7 @@ class InstructionEmbeddings:
         self,
         cfg: LanguageConfig,
         embed: Callable[[np.ndarray], np.ndarray],
-        capacity: int = 1024,
+        capacity: int = DEFAULT_INSTRUCTION_CACHE,
     ) -> None:
         self.tokenizer = instruction_tokenizer(cfg)
         self.embed = embed

@@ -22,7 +22,7 @@ from xil_server.checkpoint import (
     load_meta,
     load_normalizer,
 )
-from xil_server.language import LANGUAGE_KEY, InstructionEmbeddings
+from xil_server.language import DEFAULT_INSTRUCTION_CACHE, LANGUAGE_KEY, InstructionEmbeddings
 from xil_server.normalization import Normalizer
 from xil_server.runtime.onnx_runtime import ENCODE_FILE, LANGUAGE_FILE
 from xil_server.samplers import make_plan, request_noise, run_plan, step_range
@@ -49,7 +49,13 @@ class Prediction:
 
 
 class PolicyEngine:
-    def __init__(self, runtime: Runtime, meta: CheckpointMeta, normalizer: Normalizer) -> None:
+    def __init__(
+        self,
+        runtime: Runtime,
+        meta: CheckpointMeta,
+        normalizer: Normalizer,
+        instruction_cache: int = DEFAULT_INSTRUCTION_CACHE,
+    ) -> None:
         self.runtime = runtime
         self.meta = meta
         self.normalizer = normalizer
@@ -57,7 +63,9 @@ class PolicyEngine:
         language = meta.policy.language()
         # Embeddings depend only on the instruction: computed once per distinct one.
         self.language = (
-            None if language is None else InstructionEmbeddings(language, runtime.embed_language)
+            None
+            if language is None
+            else InstructionEmbeddings(language, runtime.embed_language, instruction_cache)
         )
 
     def check_instruction(self, instruction: str) -> None:
@@ -125,11 +133,17 @@ def example_observations(
     return out
 
 
-def load_engine(path: Path, device: str = "cpu", threads: int | None = None) -> PolicyEngine:
+def load_engine(
+    path: Path,
+    device: str = "cpu",
+    threads: int | None = None,
+    instruction_cache: int = DEFAULT_INSTRUCTION_CACHE,
+) -> PolicyEngine:
     """Load a model directory, either format: an ONNX export (``encode.onnx``, served by
     onnxruntime without torch) or a torch checkpoint (``model.safetensors``).
 
     ``threads``: intra-op threads of the runtime (None: the runtime's default).
+    ``instruction_cache``: distinct instructions whose embeddings are kept.
     """
     path = Path(path)
     if not path.is_dir():
@@ -141,13 +155,13 @@ def load_engine(path: Path, device: str = "cpu", threads: int | None = None) -> 
         if meta.policy.language() is not None and not (path / LANGUAGE_FILE).is_file():
             raise CheckpointError(f"{path / LANGUAGE_FILE}: missing (the model takes instructions)")
         normalizer = load_normalizer(path, meta.spec)
-        return PolicyEngine(OnnxRuntime(path, threads), meta, normalizer)
+        return PolicyEngine(OnnxRuntime(path, threads), meta, normalizer, instruction_cache)
     if (path / WEIGHTS_FILE).exists():
         from xil_server.runtime.torch_runtime import TorchRuntime
 
         ckpt = load_checkpoint(path)
         runtime = TorchRuntime.from_checkpoint(ckpt, device, threads)
-        return PolicyEngine(runtime, ckpt.meta, ckpt.normalizer)
+        return PolicyEngine(runtime, ckpt.meta, ckpt.normalizer, instruction_cache)
     raise CheckpointError(
         f"{path}: neither {WEIGHTS_FILE} (torch checkpoint) nor {ENCODE_FILE} (ONNX export)"
     )

@@ -33,7 +33,9 @@ class BatchingConfig(Strict):
     """Concurrent requests for the same model and step count run as one batch."""
 
     max_batch_size: int = Field(16, ge=1, description="1 turns batching off")
-    max_wait_ms: float = Field(2.0, ge=0, description="how long a batch waits to fill up")
+    max_wait_ms: float = Field(
+        0.0, ge=0, description="how long a batch waits to fill up; 0: greedy (see batcher)"
+    )
 
 
 class SessionLimits(Strict):
@@ -49,6 +51,9 @@ class ServerConfig(Strict):
     model_name: str | None = Field(None, description="name of `model` (default: its config name)")
     default_model: str | None = Field(None, description="model of requests that name none")
     threads: int | None = Field(1, ge=1, description="runtime intra-op threads per model")
+    instruction_cache: int = Field(
+        1024, ge=1, description="distinct instructions whose embeddings each model keeps"
+    )
     device: str = "cpu"
     max_message_bytes: int = Field(64 << 20, ge=1024, description="both directions")
     max_tensor_elements: int = Field(1 << 24, ge=1)

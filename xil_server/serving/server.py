@@ -23,15 +23,19 @@ def default_model_dir() -> Path:
     return Path(os.environ.get("XIL_MODEL", SHIPPED_MODEL))
 
 
+def load_engine_for(path: Path, config: ServerConfig) -> PolicyEngine:
+    return load_engine(path, config.device, config.threads, config.instruction_cache)
+
+
 def load_models(config: ServerConfig) -> dict[str, PolicyEngine]:
     """Every configured model, or a refusal naming the model that cannot be loaded."""
     if config.models is not None:
         dirs = sorted(p for p in Path(config.models).iterdir() if (p / CONFIG_FILE).is_file())
         if not dirs:
             raise CheckpointError(f"{config.models}: no model directories (with {CONFIG_FILE})")
-        return {d.name: load_engine(d, config.device, config.threads) for d in dirs}
+        return {d.name: load_engine_for(d, config) for d in dirs}
     path = Path(config.model) if config.model is not None else default_model_dir()
-    engine = load_engine(path, config.device, config.threads)
+    engine = load_engine_for(path, config)
     return {config.model_name or engine.meta.name: engine}
 
 
