@@ -21,7 +21,7 @@ from safetensors.numpy import load_file
 
 from clients.sim.env import STATE_KEYS
 from tests.conftest import ROOT, observation
-from training.config import TrainConfig
+from training.config import TrainConfig, load_train_config, match_note
 from training.dataset import DatasetError, DemoDataset
 from training.demos import record_demos
 from training.trainer import STATE_JSON, STATE_TENSORS, Hook, Trainer, latest_checkpoint
@@ -480,3 +480,25 @@ def test_recording_settings_reach_the_served_policy_info(demos: Path, tmp_path: 
         assert json.loads(server.models["m"].info.metadata["pointcloud"]) == recipe
     finally:
         server.close()
+
+
+@pytest.mark.parametrize(
+    ("backbone", "knob"),
+    [("transformer", None), ("mamba", ("expand", 1.125)), ("xlstm", ("proj_factor", 1.25))],
+)
+def test_match_parameters_sizes_the_backbone_like_the_transformer(
+    backbone: str, knob: tuple[str, float] | None
+) -> None:
+    """The shipped Lift config at dim 128: the knobs the sweep table was trained with."""
+    raw = json.loads((ROOT / "configs" / "lift_state_beso.json").read_text())
+    raw["policy"]["backbone"] = {"type": backbone}
+    cfg = load_train_config(raw, ["match_parameters=transformer"])
+    if knob is None:
+        assert cfg.policy.backbone == TrainConfig.model_validate(raw).policy.backbone
+        assert match_note(cfg) == ""
+    else:
+        assert getattr(cfg.policy.backbone, knob[0]) == knob[1]
+        assert f"{knob[0]} {knob[1]}" in match_note(cfg)
+    # What a run saves (train_config.json) loads back to the same config.
+    again = load_train_config(json.loads(cfg.model_dump_json()), [])
+    assert again == cfg

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field
 
@@ -15,6 +15,12 @@ class TrainConfig(Strict):
     task: str | None = None
     control_rate_hz: float = Field(20.0, gt=0)
     policy: PolicyConfig
+    match_parameters: Literal["transformer"] | None = Field(
+        None,
+        description="set a Mamba or xLSTM backbone's width knob (expand / proj_factor) so each "
+        "mixer has the Transformer's parameter count at this dim, as the paper compares them; "
+        "it replaces the knob's value (a Transformer backbone is left as it is)",
+    )
     instruction: str | None = Field(
         None,
         description="language-conditioned policies: the instruction of every demo the file "
@@ -38,4 +44,30 @@ class TrainConfig(Strict):
 def load_train_config(raw: dict[str, Any], overrides: list[str]) -> TrainConfig:
     for key, value in parse_overrides(overrides).items():
         set_override(raw, key, value)
-    return TrainConfig.model_validate(raw)
+    return matched_parameters(TrainConfig.model_validate(raw))
+
+
+def matched_parameters(cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` with ``match_parameters`` applied to its backbone (idempotent)."""
+    if cfg.match_parameters is None:
+        return cfg
+    from xil_server.backbones import WIDTH_FIELDS, match_parameters, mixer_parameters
+    from xil_server.config import TransformerConfig
+
+    backbone, dim = cfg.policy.backbone, cfg.policy.dim
+    if type(backbone) not in WIDTH_FIELDS:
+        return cfg
+    target = mixer_parameters(TransformerConfig(), dim)
+    policy = cfg.policy.model_copy(update={"backbone": match_parameters(backbone, dim, target)})
+    return cfg.model_copy(update={"policy": policy})
+
+
+def match_note(cfg: TrainConfig) -> str:
+    """What ``match_parameters`` chose, for the log: "" when it changed nothing."""
+    from xil_server.backbones import WIDTH_FIELDS
+
+    field = WIDTH_FIELDS.get(type(cfg.policy.backbone))
+    if cfg.match_parameters is None or field is None:
+        return ""
+    value = getattr(cfg.policy.backbone, field)
+    return f" ({cfg.policy.backbone.type} {field} {value}: the {cfg.match_parameters}'s count)"

@@ -46,7 +46,7 @@ def _demos(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from training.config import load_train_config
+    from training.config import load_train_config, match_note
     from training.trainer import Trainer, latest_checkpoint
     from xil_server.checkpoint import read_json
 
@@ -66,7 +66,8 @@ def _train(args: argparse.Namespace) -> int:
         trainer.resume(resume)
         print(f"xil train: resumed from {resume} at step {trainer.step}")
     print(
-        f"xil train: {cfg.name}: {trainer.policy.num_parameters():,} parameters, "
+        f"xil train: {cfg.name}: {trainer.policy.num_parameters():,} parameters"
+        f"{match_note(trainer.cfg)}, "
         f"{len(trainer.data)} samples from {trainer.data.n_demos} demos"
     )
     model = trainer.fit(progress=not args.quiet)
