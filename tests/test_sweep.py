@@ -14,6 +14,7 @@ from tests.conftest import ROOT
 from training.demos import record_demos
 from training.sweep import Axis, SweepConfig, cell_config, run_sweep
 from training.tables import merge_results, train_seconds
+from xil_server.backbones import mixer_parameters
 from xil_server.checkpoint import read_json
 
 
@@ -52,6 +53,16 @@ def test_axes_set_members_by_type_and_fields_by_path(demos: Path, tmp_path: Path
     assert train.name == "backbone-mamba__head-ddpm__chunk-5"
     with pytest.raises(ValueError, match="NAME=V1"):
         Axis.parse("backbone")
+
+
+def test_a_sweep_can_match_every_backbone_to_the_transformer(demos: Path, tmp_path: Path) -> None:
+    cfg = tiny(demos, tmp_path, ["backbone=transformer,mamba,xlstm"])
+    cfg.overrides.append("match_parameters=transformer")
+    sizes = {}
+    for backbone in ("transformer", "mamba", "xlstm"):
+        policy = cell_config(cfg, (backbone,)).policy
+        sizes[backbone] = mixer_parameters(policy.backbone, policy.dim)
+    assert all(abs(n - sizes["transformer"]) <= 0.1 * sizes["transformer"] for n in sizes.values())
 
 
 def test_sweep_trains_evaluates_and_tabulates(demos: Path, tmp_path: Path) -> None:
