@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, ModelWrapValidatorHandler, model_validator
 
 from xil_server.config import PolicyConfig, Strict, parse_overrides, set_override
 
@@ -40,15 +40,23 @@ class TrainConfig(Strict):
     bf16: bool = Field(False, description="bfloat16 autocast (faster on CPUs with AVX512-BF16)")
     threads: int | None = Field(None, ge=1)
 
+    @model_validator(mode="wrap")
+    @classmethod
+    def _match(cls, data: Any, handler: ModelWrapValidatorHandler[TrainConfig]) -> TrainConfig:
+        # Here, not in a loader, so that every TrainConfig (file, sweep cell, Python API,
+        # a saved train_config.json) holds the width it trains with.
+        return matched_parameters(handler(data))
+
 
 def load_train_config(raw: dict[str, Any], overrides: list[str]) -> TrainConfig:
     for key, value in parse_overrides(overrides).items():
         set_override(raw, key, value)
-    return matched_parameters(TrainConfig.model_validate(raw))
+    return TrainConfig.model_validate(raw)
 
 
 def matched_parameters(cfg: TrainConfig) -> TrainConfig:
-    """``cfg`` with ``match_parameters`` applied to its backbone (idempotent)."""
+    """``cfg`` with ``match_parameters`` applied to its backbone (idempotent); called by
+    TrainConfig's validation."""
     if cfg.match_parameters is None:
         return cfg
     from xil_server.backbones import WIDTH_FIELDS, match_parameters, mixer_parameters

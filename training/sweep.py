@@ -28,7 +28,7 @@ from typing import Any
 
 from clients.sim.evaluate import EvalConfig, evaluate
 from training.config import TrainConfig, load_train_config
-from training.tables import train_seconds, write_table
+from training.tables import finished_cell, train_seconds, write_table
 from training.trainer import Trainer, latest_checkpoint
 from xil_server.config import parse_value, set_override
 from xil_server.runtime.engine import load_engine
@@ -94,8 +94,7 @@ def run_cell(cfg: SweepConfig, values: tuple[Any, ...], progress: bool) -> dict[
     run = cfg.out / name
     report_file = run / "eval.json"
     if report_file.is_file():  # done in an earlier run of the sweep
-        record: dict[str, Any] = json.loads(report_file.read_text())["sweep"]
-        return {**record, "train_s": train_seconds(run)}
+        return finished_cell(run)
     train_cfg = cell_config(cfg, values)
     trainer = Trainer(train_cfg, run, command=cfg.command)
     resumed = latest_checkpoint(run)  # an interrupted cell continues from its last checkpoint

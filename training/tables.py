@@ -72,6 +72,13 @@ def train_seconds(run: Path) -> float:
     return round(total + last, 1)
 
 
+def finished_cell(run: Path) -> dict[str, Any]:
+    """The table record of an evaluated cell (``run``/eval.json), its train time summed over
+    every run that trained it (records from before resuming counted only the last)."""
+    record: dict[str, Any] = json.loads((run / "eval.json").read_text())["sweep"]
+    return {**record, "train_s": train_seconds(run)}
+
+
 def finished_cells(out: Path) -> tuple[list[dict[str, Any]], list[str]]:
     """The cells of a sweep directory that are evaluated (``<cell>/eval.json``), in the
     order they finished, and the sweep command from their checkpoints' provenance: a table
@@ -80,8 +87,7 @@ def finished_cells(out: Path) -> tuple[list[dict[str, Any]], list[str]]:
     cells, commands = [], []
     for report in reports:
         run = report.parent
-        record = json.loads(report.read_text())["sweep"]
-        cells.append({**record, "train_s": train_seconds(run)})
+        cells.append(finished_cell(run))
         config = json.loads((run / "model" / "config.json").read_text())
         commands.append(config.get("provenance", {}).get("command", f"(sweep in {out})"))
     return cells, list(dict.fromkeys(commands))

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from training.config import TrainConfig, matched_parameters
+from training.config import TrainConfig
 from training.dataset import DemoDataset
 from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, save_checkpoint
 from xil_server.normalization import Normalizer
@@ -132,7 +132,7 @@ class Trainer:
         command: str | None = None,
     ) -> None:
         """``command``: how the run was launched, recorded in the checkpoint's provenance."""
-        self.cfg = cfg = matched_parameters(cfg)
+        self.cfg = cfg
         self.out = Path(out)
         self.hooks = hooks or []
         if cfg.threads:

@@ -124,7 +124,7 @@ def example_instructions(cfg: LanguageConfig, n: int) -> list[str]:
     return [pool[i % len(pool)] for i in range(n)]
 
 
-DEFAULT_INSTRUCTION_CACHE = 1024  # distinct instructions kept per model (ServerConfig field)
+DEFAULT_INSTRUCTION_CACHE = 1024  # distinct instructions kept per model (ServerConfig's default)
 
 
 class InstructionEmbeddings:

@@ -13,6 +13,7 @@ from typing import Any
 from pydantic import Field, ValidationError, model_validator
 
 from xil_server.config import Strict, set_override
+from xil_server.language import DEFAULT_INSTRUCTION_CACHE
 
 
 class TLSConfig(Strict):
@@ -52,7 +53,9 @@ class ServerConfig(Strict):
     default_model: str | None = Field(None, description="model of requests that name none")
     threads: int | None = Field(1, ge=1, description="runtime intra-op threads per model")
     instruction_cache: int = Field(
-        1024, ge=1, description="distinct instructions whose embeddings each model keeps"
+        DEFAULT_INSTRUCTION_CACHE,
+        ge=1,
+        description="distinct instructions whose embeddings each model keeps",
     )
     device: str = "cpu"
     max_message_bytes: int = Field(64 << 20, ge=1024, description="both directions")
