@@ -1,8 +1,11 @@
-"""Shared by the benchmarks: an ``xil serve`` subprocess and its memory."""
+"""Shared by the benchmarks: an ``xil serve`` subprocess and its memory, random models, and
+side-by-side timing."""
 
 from __future__ import annotations
 
 import subprocess
+import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -83,3 +86,13 @@ def paper_sized_model(out: Path) -> Path:
         }
     )
     return save_random_model(out, config, spec)
+
+
+def time_round(calls: Mapping[str, Callable[[], object]], times: dict[str, list[float]]) -> None:
+    """Call each of ``calls`` once, in order, appending its wall time (ms) to ``times[name]``.
+    Timing the candidates round by round, not one block each, lets a noisy machine's slow
+    spells hit all of them alike, so their ratios hold."""
+    for name, call in calls.items():
+        t0 = time.perf_counter()
+        call()
+        times.setdefault(name, []).append((time.perf_counter() - t0) * 1e3)

@@ -15,6 +15,7 @@ on them.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import tempfile
 import time
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import paper_sized_model
+from benchmarks.common import paper_sized_model, time_round
 from xil_server.export.onnx import export_model
 from xil_server.runtime.engine import PolicyEngine, example_observations, load_engine
 from xil_server.serving.server import default_model_dir
@@ -37,12 +38,10 @@ def time_pair(
     for engine in engines.values():  # warm-up
         engine.predict(obs, None, rngs)
     times: dict[str, list[float]] = {name: [] for name in engines}
+    calls = {name: functools.partial(e.predict, obs, None, rngs) for name, e in engines.items()}
     start = time.perf_counter()
     while len(times["torch"]) < min_runs or time.perf_counter() - start < seconds:
-        for name, engine in engines.items():
-            t0 = time.perf_counter()
-            engine.predict(obs, None, rngs)
-            times[name].append((time.perf_counter() - t0) * 1e3)
+        time_round(calls, times)
     return times
 
 

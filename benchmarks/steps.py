@@ -3,8 +3,9 @@
 For DDPM, BESO and RF heads, each with a decoder-only and an encoder-decoder model (random
 weights, the shipped model's sizes: state observations, dim 128, 4 layers, chunk 10), measures
 whole-prediction p50 latency at 1, 4, 8, 12 and 16 steps, fits the marginal cost of one more
-step (least-squares slope), and divides it by the p50 of one denoiser forward measured in the
-same run. A ratio near 1 means a step costs one network call and nothing else (goal: at most
+step (least-squares slope), and divides it by the p50 of one denoiser forward. The five step
+counts and the forward are timed round by round (one call of each per round), so a slow spell
+of the machine hits all of them alike instead of bending the slope. A ratio near 1 means a step costs one network call and nothing else (goal: at most
 1.1); the encoder runs once per request, so it only shifts the intercept.
 
     python -m benchmarks.steps [--runs 30] [--threads 1]
@@ -15,13 +16,12 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
-import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import STATE, save_random_model, state_spec
+from benchmarks.common import STATE, save_random_model, state_spec, time_round
 from xil_server.checkpoint import load_checkpoint
 from xil_server.config import PolicyConfig
 from xil_server.runtime.engine import PolicyEngine, example_observations, load_engine
@@ -47,30 +47,26 @@ def build(out: Path, head: Mapping[str, object], architecture: Mapping[str, obje
     return save_random_model(out, config, state_spec())
 
 
-def p50(fn: Callable[[], object], runs: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return float(np.median(times))
-
-
 def measure(engine: PolicyEngine, runs: int) -> tuple[list[float], float]:
+    """p50 ms of a whole prediction at each of STEPS, and of one denoiser forward."""
     obs = example_observations(engine.meta, engine.normalizer, 1)
 
     def predict(steps: int) -> Callable[[], object]:
         return lambda: engine.predict(obs, steps, [np.random.default_rng(0)])
 
-    latencies = [p50(predict(n), runs) for n in STEPS]
     # One denoiser forward, as the sampling loop calls it: context precomputed.
     context = engine.runtime.encode(engine.normalizer.normalize_observations(obs))
     plan = make_plan(engine.config.head, 4)
     x = np.random.default_rng(0).standard_normal((1, engine.config.chunk, 7)).astype(np.float32)
     level = np.full((1,), plan.noise_level[0], dtype=np.float32)
-    forward = p50(lambda: engine.runtime.denoise(context, x, level), runs * 4)
-    return latencies, forward
+    calls: dict[str, Callable[[], object]] = {str(n): predict(n) for n in STEPS}
+    calls["forward"] = lambda: engine.runtime.denoise(context, x, level)
+    times: dict[str, list[float]] = {}
+    time_round(calls, {})  # warm-up
+    for _ in range(runs):
+        time_round(calls, times)
+    p50 = {name: float(np.median(t)) for name, t in times.items()}
+    return [p50[str(n)] for n in STEPS], p50["forward"]
 
 
 def main() -> None:
