@@ -3,6 +3,10 @@ side-by-side timing."""
 
 from __future__ import annotations
 
+import datetime
+import json
+import os
+import platform
 import subprocess
 import time
 from collections.abc import Callable, Mapping
@@ -14,6 +18,9 @@ from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, save_checkpoin
 from xil_server.config import ObservationSpec, PolicyConfig, PolicySpec
 from xil_server.normalization import Normalizer
 from xil_server.serving.process import spawn_server
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS_DIR = ROOT / "results" / "benchmarks"
 
 
 def start_server(args: list[str]) -> tuple[subprocess.Popen[bytes], str]:
@@ -96,3 +103,38 @@ def time_round(calls: Mapping[str, Callable[[], object]], times: dict[str, list[
         t0 = time.perf_counter()
         call()
         times.setdefault(name, []).append((time.perf_counter() - t0) * 1e3)
+
+
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    dirty = subprocess.run(["git", "status", "--porcelain"], cwd=ROOT, capture_output=True)
+    return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
+def write_result(name: str, result: dict[str, object], out_dir: Path | None = None) -> Path:
+    """Print ``result`` as the benchmark's last line (one JSON object) and write it, with the
+    machine, date and commit it was measured on, to ``results/benchmarks/<name>.json``: the
+    file the README quotes."""
+    record = {
+        "benchmark": name,
+        **result,
+        "machine": {
+            "host": platform.node(),
+            "cpu_count": os.cpu_count(),
+            "processor": platform.processor() or platform.machine(),
+            "python": platform.python_version(),
+        },
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "commit": _git_commit(),
+    }
+    directory = out_dir or RESULTS_DIR
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"{name}.json"
+    path.write_text(json.dumps(record, indent=2) + "\n")
+    print(json.dumps(record))
+    return path

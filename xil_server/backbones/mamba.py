@@ -5,7 +5,7 @@ input-dependent dt, B, C -> selective scan ``h_t = exp(dt_t A) h_{t-1} + dt_t B_
 ``y_t = C_t h_t + D x_t`` -> gated by SiLU(z) -> out_proj.
 
 Own implementation rather than ``mambapy`` or ``mamba-ssm``: ``mamba-ssm`` needs CUDA,
-``mambapy``'s parallel scan exports to ONNX with wrong results (FACTS.md), and its sequential
+``mambapy``'s parallel scan exports to ONNX with wrong results (docs/platform-notes.md), and its sequential
 scan is the same dozen lines as here. The scan is a Python loop over the tokens, so the
 TorchScript exporter unrolls it and the exported graph has the example's sequence length;
 a model's sequence length is fixed by its config, so only the batch axis must stay dynamic.

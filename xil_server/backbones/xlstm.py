@@ -8,7 +8,7 @@ SiLU(z); down-project. The surrounding X-Block supplies the pre-norm and the res
 The cell runs in its parallel form: for a fixed sequence length this is exact (checked against
 the recurrence in the tests) and a few matmuls instead of a Python loop. Own implementation
 rather than the ``xlstm`` package: that one exports with static shapes only through
-TorchScript (FACTS.md), and the block is a page of code; this one keeps the batch axis
+TorchScript (docs/platform-notes.md), and the block is a page of code; this one keeps the batch axis
 dynamic (the sequence length is fixed per model anyway).
 """
 

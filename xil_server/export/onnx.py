@@ -40,7 +40,7 @@ from xil_server.runtime.torch_runtime import TorchRuntime
 
 DEFAULT_OPSET = 17
 DEFAULT_TOLERANCE = 1e-4
-EXAMPLE_BATCH = 2  # not 1: an example batch of 1 can freeze the batch axis (FACTS.md)
+EXAMPLE_BATCH = 2  # not 1: an example batch of 1 can freeze the batch axis (docs/platform-notes.md)
 CHECK_BATCH = 3
 
 
@@ -98,7 +98,7 @@ def _export_graphs(policy: Policy, ckpt: Checkpoint, out: Path, opset: int) -> N
     obs_t = tuple(torch.from_numpy(np.array(obs[k])) for k in keys)
     batch_axis = {0: "batch"}
     # The TorchScript exporter is deprecated in favour of the dynamo one, which needs the
-    # onnxscript package and, for some backbones, freezes the sequence length (FACTS.md).
+    # onnxscript package and, for some backbones, freezes the sequence length (docs/platform-notes.md).
     # The parity check below is what vouches for the graphs, whichever exporter made them.
     # Tracer warnings (shape-dependent Python values, e.g. in GroupNorm) are covered the same
     # way: parity is checked at a batch size other than the example's.

@@ -22,7 +22,7 @@ def session_options(threads: int | None):  # -> onnxruntime.SessionOptions
     if threads is not None:
         opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
-    # Spinning threads steal the core a simulator or another model needs (FACTS.md).
+    # Spinning threads steal the core a simulator or another model needs (docs/platform-notes.md).
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     return opts
