@@ -1,7 +1,8 @@
 """Evaluate a served policy in robosuite: each episode is one ``StreamActions`` session.
 
 Per episode: reset the environment with the episode's seed, then repeatedly send the current
-observation, execute ``execute`` actions of the returned chunk (default: all of it, as X-IL
+observation (and, for a model with an observation history, every frame in between: see
+``run_episode``), execute ``execute`` actions of the returned chunk (default: all of it, as X-IL
 does), and stop at success or at the horizon. The report holds the success rate with a 95 %
 Wilson interval, episode lengths and the client-measured round-trip latency of every request.
 
@@ -58,6 +59,16 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 
 def run_episode(client: PolicyClient, env: Any, seed: int, cfg: EvalConfig) -> dict[str, Any]:
+    """One episode on one ``StreamActions`` session.
+
+    The server's observation window must hold consecutive control steps, as the training
+    windows do (``training.dataset``: the frames at t - T + 1 .. t). So with an observation
+    history above 1, the frame after every executed action goes to the server, the ones
+    inside a chunk with ``predict=False`` (appended to the history, no chunk computed);
+    sending only the frame that asks for the next chunk would leave the window's frames a
+    chunk apart. With a history of 1 those frames would be discarded unseen: not sent.
+    """
+    send_every_frame = client.info.obs_history > 1
     obs = reset(env, seed)
     latencies: list[float] = []
     steps, success = 0, False
@@ -67,7 +78,8 @@ def run_episode(client: PolicyClient, env: Any, seed: int, cfg: EvalConfig) -> d
             chunk = session.step(obs)
             latencies.append((time.perf_counter() - start) * 1e3)
             assert chunk is not None
-            for action in chunk.actions[: cfg.execute or len(chunk.actions)]:
+            actions = chunk.actions[: cfg.execute or len(chunk.actions)]
+            for i, action in enumerate(actions):
                 obs, _, _, _ = env.step(action.astype(np.float64))
                 steps += 1
                 if is_success(env):
@@ -75,6 +87,8 @@ def run_episode(client: PolicyClient, env: Any, seed: int, cfg: EvalConfig) -> d
                     break
                 if steps >= cfg.horizon:
                     break
+                if send_every_frame and i < len(actions) - 1:  # the last one asks for a chunk
+                    session.step(obs, predict=False)
     return {"seed": seed, "success": success, "length": steps, "latencies_ms": latencies}
 
 
