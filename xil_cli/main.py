@@ -111,10 +111,41 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _token(args: argparse.Namespace) -> str | None:
+    """``--token``, or the first line of ``--token-file`` (keeps it out of ``ps``)."""
+    if args.token_file is not None:
+        lines = Path(args.token_file).read_text().split()
+        if not lines:
+            raise ValueError(f"--token-file {args.token_file}: the file is empty, a token expected")
+        return lines[0]
+    return str(args.token) if args.token else None
+
+
+def _connection(args: argparse.Namespace) -> dict[str, str | None]:
+    """The ``add_connection_flags`` values as PolicyClient / EvalConfig keyword arguments."""
+
+    def path(value: Path | None) -> str | None:
+        return None if value is None else str(value)
+
+    if (args.tls_cert is None) != (args.tls_key is None):
+        raise ValueError(
+            "--tls-cert and --tls-key go together (the client certificate and its key)"
+        )
+    if args.tls_cert is not None and args.tls_ca is None:
+        raise ValueError("--tls-cert needs --tls-ca (the CA that signed the server's certificate)")
+    return {
+        "token": _token(args),
+        "tls_ca": path(args.tls_ca),
+        "tls_cert": path(args.tls_cert),
+        "tls_key": path(args.tls_key),
+    }
+
+
 def _eval(args: argparse.Namespace) -> int:
     from clients.sim.evaluate import EvalConfig, evaluate, print_summary
 
     cfg = EvalConfig(
+        **_connection(args),
         server=args.server,
         task=args.task,
         episodes=args.episodes,
@@ -189,7 +220,15 @@ def _info(args: argparse.Namespace) -> int:
 
     from clients.client import PolicyClient
 
-    with PolicyClient(args.server) as client:
+    connection = _connection(args)
+    with PolicyClient(
+        args.server,
+        model=args.model,
+        token=connection["token"],
+        tls_ca=Path(connection["tls_ca"]) if connection["tls_ca"] else None,
+        tls_cert=Path(connection["tls_cert"]) if connection["tls_cert"] else None,
+        tls_key=Path(connection["tls_key"]) if connection["tls_key"] else None,
+    ) as client:
         print(json.dumps(MessageToDict(client.info), indent=2))
     return 0
 
@@ -197,6 +236,16 @@ def _info(args: argparse.Namespace) -> int:
 def add_set(p: argparse.ArgumentParser, help: str) -> None:
     """``--set KEY=VALUE`` (repeatable): a dotted config field, the value parsed as JSON."""
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=help)
+
+
+def add_connection_flags(p: argparse.ArgumentParser) -> None:
+    """How a client reaches a server started with ``--token-file`` / ``--tls-*``."""
+    token = p.add_mutually_exclusive_group()
+    token.add_argument("--token", help="bearer token (visible in ps: prefer --token-file)")
+    token.add_argument("--token-file", type=Path, help="file whose first line is the token")
+    p.add_argument("--tls-ca", type=Path, help="PEM CA of the server's certificate (enables TLS)")
+    p.add_argument("--tls-cert", type=Path, help="PEM client certificate (mutual TLS)")
+    p.add_argument("--tls-key", type=Path, help="PEM key of --tls-cert")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -291,6 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="",
         help="depth cameras of a model's point cloud (default agentview,sideview)",
     )
+    add_connection_flags(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_eval)
 
@@ -333,6 +383,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("info", help="print a server's GetPolicyInfo")
     p.add_argument("--server", default="127.0.0.1:50051")
+    p.add_argument("--model", default="", help="which served model (default: the server's)")
+    add_connection_flags(p)
     p.set_defaults(func=_info)
     return parser
 

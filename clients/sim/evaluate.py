@@ -23,6 +23,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
 from multiprocessing.util import Finalize
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -47,6 +48,30 @@ class EvalConfig:
     # Depth cameras of a point cloud the model declares; None: the server's metadata
     # "pointcloud" (a PointCloudConfig as JSON) if it has one, else PointCloudConfig's default.
     pointcloud_cameras: list[str] | None = None
+    # How to reach a secured server (PolicyClient's arguments): a bearer token, the PEM CA of
+    # the server's certificate (TLS) and a client certificate and key (mutual TLS).
+    token: str | None = None
+    tls_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+
+    def client(self) -> PolicyClient:
+        """A client for the evaluated model on the configured server."""
+        return PolicyClient(
+            self.server,
+            model=self.model,
+            token=self.token,
+            tls_ca=Path(self.tls_ca) if self.tls_ca else None,
+            tls_cert=Path(self.tls_cert) if self.tls_cert else None,
+            tls_key=Path(self.tls_key) if self.tls_key else None,
+        )
+
+    def to_report(self) -> dict[str, Any]:
+        """The config as the report records it: a token is a secret, so only whether one was
+        used."""
+        out = asdict(self)
+        out["token"] = "<set>" if self.token else None
+        return out
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -108,7 +133,7 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(cfg: EvalConfig, options: EnvOptions) -> None:
-    client = PolicyClient(cfg.server, model=cfg.model)
+    client = cfg.client()
     client.wait_ready()
     env = make_env(cfg.task, horizon=cfg.horizon, options=options)
     _WORKER.update(client=client, env=env, cfg=cfg)
@@ -162,7 +187,7 @@ def _progress(done: int, total: int, successes: int) -> None:
 
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     start = time.perf_counter()
-    with PolicyClient(cfg.server, model=cfg.model) as client:
+    with cfg.client() as client:
         client.wait_ready()
         info = client.info
         if info.metadata.get("task") and info.metadata["task"] != cfg.task:
@@ -206,7 +231,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
             **dict(info.components),
         },
         "observations": options.to_dict(),
-        "config": asdict(cfg),
+        "config": cfg.to_report(),
         "seconds": time.perf_counter() - start,
         "per_episode": [{k: v for k, v in e.items() if k != "latencies_ms"} for e in episodes],
     }
