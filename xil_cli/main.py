@@ -1,4 +1,4 @@
-"""``xil demos | train | export | serve | eval | info``."""
+"""``xil demos | train | export | serve | eval | record | info | sweep | sweep-table``."""
 
 from __future__ import annotations
 
@@ -55,7 +55,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.data:
         overrides.append(f"data={args.data}")
     cfg = load_train_config(raw, overrides)
-    trainer = Trainer(cfg, args.out, command=" ".join(["xil", *sys.argv[1:]]))
+    trainer = Trainer(cfg, args.out, command=_command_line(args))
     if args.resume:
         resume = Path(args.resume)
         if resume == Path(args.out) or (resume / "checkpoints").is_dir():
@@ -143,6 +143,7 @@ def _connection(args: argparse.Namespace) -> dict[str, str | None]:
 
 def _eval(args: argparse.Namespace) -> int:
     from clients.sim.evaluate import EvalConfig, evaluate, print_summary
+    from xil_cli.record import git_commit
 
     cfg = EvalConfig(
         **_connection(args),
@@ -160,11 +161,24 @@ def _eval(args: argparse.Namespace) -> int:
         or None,
     )
     report = evaluate(cfg, progress=not args.quiet)
+    report["command"] = _command_line(args)
+    report["git_commit"] = git_commit()
     print_summary(report)
     if args.report:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
         Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
         print(f"report -> {args.report}")
+    return 0
+
+
+def _record(args: argparse.Namespace) -> int:
+    from xil_cli.record import record_evaluation
+
+    record = record_evaluation(args.model, str(args.evaluation), args.name)
+    print(
+        f"xil record: {args.model}/config.json evaluation.{args.name} <- {args.evaluation} "
+        f"({record['successes']}/{record['episodes']} successes)"
+    )
     return 0
 
 
@@ -183,7 +197,7 @@ def _sweep(args: argparse.Namespace) -> int:
         denoising_steps=args.denoising_steps,
         workers=args.workers,
         horizon=args.horizon,
-        command=" ".join(["xil", *sys.argv[1:]]),
+        command=_command_line(args),
     )
     run_sweep(cfg, progress=not args.quiet)
     print((args.out / "results.md").read_text())
@@ -231,6 +245,11 @@ def _info(args: argparse.Namespace) -> int:
     ) as client:
         print(json.dumps(MessageToDict(client.info), indent=2))
     return 0
+
+
+def _command_line(args: argparse.Namespace) -> str:
+    """How this command was run, for the records it writes."""
+    return " ".join(["xil", *args.argv])
 
 
 def add_set(p: argparse.ArgumentParser, help: str) -> None:
@@ -344,6 +363,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_eval)
 
+    p = sub.add_parser("record", help="merge an `xil eval --report` file into a model's config")
+    p.add_argument("--model", type=Path, required=True, help="model directory")
+    p.add_argument("--evaluation", type=Path, required=True, help="the xil eval report (JSON)")
+    p.add_argument("--name", required=True, help="record name, e.g. test or validation")
+    p.set_defaults(func=_record)
+
     p = sub.add_parser("sweep", help="train and evaluate a grid over the axes; write a table")
     p.add_argument("--config", type=Path, required=True, help="base training config (JSON)")
     p.add_argument("--out", type=Path, required=True)
@@ -391,6 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
