@@ -34,17 +34,19 @@ ENV PIP_NO_CACHE_DIR=1 \
 COPY scripts/container/pip/ /tmp/pip/
 RUN python3 -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
-# The base dependencies and build requirements, read from pyproject.toml.
+# The build requirements, the base dependencies and one extra's, read from pyproject.toml:
+# /tmp/requirements-<extra>.txt for the `serve-onnx` (slim) and `serve` (torch) extras.
 COPY pyproject.toml /tmp/pyproject.toml
-RUN python -c "import tomllib; p = tomllib.load(open('/tmp/pyproject.toml', 'rb')); \
-print('\n'.join(p['build-system']['requires'] + p['project']['dependencies']))" \
-    > /tmp/requirements.txt
+RUN for extra in serve-onnx serve; do python -c "import sys, tomllib; \
+p = tomllib.load(open('/tmp/pyproject.toml', 'rb')); \
+print('\n'.join(p['build-system']['requires'] + p['project']['dependencies'] \
++ p['project']['optional-dependencies'][sys.argv[1]]))" "$extra" \
+    > "/tmp/requirements-$extra.txt"; done
 
 FROM build-base AS slim-build
 LABEL xil-server.stage=slim-build
-# onnxruntime only: the `onnx` package is needed to export, not to serve.
-ARG ONNXRUNTIME="onnxruntime>=1.18"
-RUN pip install -r /tmp/requirements.txt "${ONNXRUNTIME}"
+# The `serve-onnx` extra: onnxruntime only (the `onnx` package is needed to export, not to serve).
+RUN pip install -r /tmp/requirements-serve-onnx.txt
 COPY --from=sources /src /src
 RUN pip install --no-deps --no-build-isolation /src \
  && pip uninstall -y pip setuptools \
@@ -67,7 +69,7 @@ ARG TORCH_TRIM=1
 RUN if [ "${TORCH_TRIM}" = 1 ]; then \
         t="$(python -c 'import pathlib, torch; print(pathlib.Path(torch.__file__).parent)')" \
      && rm -rf "$t/include" "$t/test" "$t/share/cmake" "$t"/bin/*Test "$t"/bin/test_*; fi
-RUN pip install -r /tmp/requirements.txt
+RUN pip install -r /tmp/requirements-serve.txt
 COPY --from=sources /src /src
 RUN pip install --no-deps --no-build-isolation /src \
  && rm -rf /opt/venv/share
