@@ -226,7 +226,11 @@ def test_pointcloud_is_deterministic_with_fixed_n(cam_env: Any) -> None:
             b = PointCloudBuilder(model, cfg)(data, depths, images)
             assert a.shape == (n, 6) and a.dtype == np.float32
             np.testing.assert_array_equal(a, b)
-            assert a[:, 3:].min() >= 0.0 and a[:, 3:].max() <= 1.0
+            # Each point's colour is a pixel of one of the cameras' images, scaled to [0, 1].
+            colours = {tuple(px) for image in images.values() for px in image.reshape(-1, 3)}
+            scaled = a[:, 3:] * 255
+            np.testing.assert_allclose(scaled, np.round(scaled), atol=1e-3)
+            assert {tuple(px) for px in np.round(scaled).astype(np.uint8)} <= colours
     other = PointCloudBuilder(model, PointCloudConfig(cameras=CAMERAS, seed=1))(data, depths)
     first = PointCloudBuilder(model, PointCloudConfig(cameras=CAMERAS))(data, depths)
     assert not np.array_equal(other, first)  # the seed picks the sample

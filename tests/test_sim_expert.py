@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from clients.sim.env import STATE_KEYS, TASKS, env_metadata, is_success, make_env, reset
-from clients.sim.expert import LiftExpert, wrap_quarter
+from clients.sim.expert import CLOSE, OPEN, LiftExpert, Phase, wrap_quarter
 from training.demos import POST_SUCCESS_STEPS, record_demos
 
 STATE_SHAPES = {
@@ -72,17 +72,22 @@ def test_wrap_quarter() -> None:
 
 @pytest.mark.parametrize("seed", [11, 12, 13])
 def test_expert_solves_lift(env: Any, seed: int) -> None:
+    """Solved, by going through the four phases in order with the gripper open until the
+    grasp and closed from then on."""
     expert = LiftExpert()
     expert.reset()
     obs = reset(env, seed)
-    steps = 0
+    steps, phases = 0, []
     while steps < 80 and not is_success(env):
         action = expert.act(obs)
         assert action.shape == (7,) and action.dtype == np.float32
-        assert np.all(np.abs(action) <= 1.0)
+        grasping = expert.phase in (Phase.GRASP, Phase.LIFT)
+        assert action[6] == (CLOSE if grasping else OPEN), (steps, expert.phase)
+        phases.append(expert.phase.value)
         obs, _, _, _ = env.step(action)
         steps += 1
     assert is_success(env), f"seed {seed} not solved in {steps} steps"
+    assert sorted(phases) == phases and set(phases) == {p.value for p in Phase}
 
 
 def test_env_metadata_is_robomimic_style(env: Any) -> None:
@@ -114,7 +119,11 @@ def test_record_demos_schema(tmp_path: Path, env: Any) -> None:
             assert int(demo.attrs["seed"]) == seed
             actions = demo["actions"][()]
             assert actions.shape == (n, 7) and actions.dtype == np.float32
-            assert np.all(np.abs(actions) <= 1.0)
+            # The stored actions are the expert's for the stored observations, row by row.
+            expert = LiftExpert()
+            for t in range(n):
+                row = {k: demo["obs"][k][t] for k in demo["obs"]}
+                np.testing.assert_array_equal(actions[t], expert.act(row), err_msg=f"row {t}")
             first = reset(env, seed)
             low_dim = {k for k, v in first.items() if np.asarray(v).ndim <= 1}
             assert set(demo["obs"].keys()) == low_dim

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.conftest import ROOT
@@ -75,7 +76,14 @@ def test_sweep_trains_evaluates_and_tabulates(demos: Path, tmp_path: Path) -> No
         "backbone-mamba__head-rf",
     ]
     for c in cells:
-        assert c["episodes"] == 1 and 0.0 <= c["success_rate"] <= 1.0
+        # Each cell's figures are its own evaluation's: episodes from the cell's report, the
+        # rate and length computed from that report's episodes.
+        report = json.loads((tmp_path / "sweep" / c["cell"] / "eval.json").read_text())
+        episodes = report["per_episode"]
+        assert c["episodes"] == len(episodes) == 1
+        assert c["successes"] == sum(e["success"] for e in episodes)
+        assert c["success_rate"] == c["successes"] / c["episodes"]
+        assert c["mean_episode_length"] == np.mean([e["length"] for e in episodes])
         assert (tmp_path / "sweep" / c["cell"] / "model" / "config.json").is_file()
     table = (tmp_path / "sweep" / "results.md").read_text()
     assert "| backbone \\\\ head | bc | rf |" in table
