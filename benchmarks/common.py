@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from xil_cli.record import git_commit
 from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, save_checkpoint
 from xil_server.config import ObservationSpec, PolicyConfig, PolicySpec
 from xil_server.normalization import Normalizer
@@ -105,17 +106,6 @@ def time_round(calls: Mapping[str, Callable[[], object]], times: dict[str, list[
         times.setdefault(name, []).append((time.perf_counter() - t0) * 1e3)
 
 
-def _git_commit() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
-        )
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    dirty = subprocess.run(["git", "status", "--porcelain"], cwd=ROOT, capture_output=True)
-    return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
-
-
 def write_result(name: str, result: dict[str, object], out_dir: Path | None = None) -> Path:
     """Print ``result`` as the benchmark's last line (one JSON object) and write it, with the
     machine, date and commit it was measured on, to ``results/benchmarks/<name>.json``: the
@@ -130,7 +120,7 @@ def write_result(name: str, result: dict[str, object], out_dir: Path | None = No
             "python": platform.python_version(),
         },
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "commit": _git_commit(),
+        "commit": git_commit() or "unknown",
     }
     directory = out_dir or RESULTS_DIR
     directory.mkdir(parents=True, exist_ok=True)

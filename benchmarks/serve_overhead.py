@@ -4,7 +4,8 @@ For each model, starts ``xil serve`` in a subprocess (its own process, as in dep
 then alternates one in-process ``PolicyEngine.predict`` and one ``Predict`` round trip over
 loopback with the same observation, so machine noise hits both alike. Models: the shipped
 state model and a two-camera image model (two 128 px RGB cameras through ResNet-18 trunks,
-embedding 256, 8 layers; random weights). Prints a table and, last, one JSON line.
+embedding 256, 8 layers; random weights). Prints a table and, last, one JSON line (also written to
+results/benchmarks/serve_overhead.json).
 
     python -m benchmarks.serve_overhead [--requests 300] [--threads 1]
 """
@@ -12,14 +13,13 @@ embedding 256, 8 layers; random weights). Prints a table and, last, one JSON lin
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import paper_sized_model, start_server, stop_server
+from benchmarks.common import paper_sized_model, start_server, stop_server, write_result
 from clients.client import PolicyClient
 from xil_server.runtime.engine import example_observations, load_engine
 from xil_server.serving.server import default_model_dir
@@ -57,7 +57,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="runtime threads, both sides")
     args = parser.parse_args()
 
-    result: dict[str, object] = {"benchmark": "serve_overhead", "threads": args.threads}
+    result: dict[str, object] = {"threads": args.threads}
     print(f"{'model':<16}{'in-process p50':>16}{'gRPC p50':>12}{'overhead':>11}{'ratio':>8}")
     with tempfile.TemporaryDirectory() as tmp:
         models = {
@@ -77,7 +77,7 @@ def main() -> None:
             result[f"{label}_overhead_p50_ms"] = round(rp - lp, 3)
             result[f"{label}_grpc_over_in_process_p50_ratio"] = round(rp / lp, 3)
             print(f"{label:<16}{lp:>14.2f}ms{rp:>10.2f}ms{rp - lp:>9.2f}ms{rp / lp:>8.3f}")
-    print(json.dumps(result))
+    write_result("serve_overhead", result)
 
 
 if __name__ == "__main__":

@@ -5,8 +5,10 @@ weights, the shipped model's sizes: state observations, dim 128, 4 layers, chunk
 whole-prediction p50 latency at 1, 4, 8, 12 and 16 steps, fits the marginal cost of one more
 step (least-squares slope), and divides it by the p50 of one denoiser forward. The five step
 counts and the forward are timed round by round (one call of each per round), so a slow spell
-of the machine hits all of them alike instead of bending the slope. A ratio near 1 means a step costs one network call and nothing else (goal: at most
-1.1); the encoder runs once per request, so it only shifts the intercept.
+of the machine hits all of them alike instead of bending the slope. A ratio near 1 means a
+step costs one network call and nothing else (goal: at most 1.1); the encoder runs once per
+request, so it only shifts the intercept. Prints a table and, last, one JSON line (also
+written to results/benchmarks/steps.json).
 
     python -m benchmarks.steps [--runs 30] [--threads 1]
 """
@@ -14,14 +16,13 @@ of the machine hits all of them alike instead of bending the slope. A ratio near
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import STATE, save_random_model, state_spec, time_round
+from benchmarks.common import STATE, save_random_model, state_spec, time_round, write_result
 from xil_server.checkpoint import load_checkpoint
 from xil_server.config import PolicyConfig
 from xil_server.runtime.engine import PolicyEngine, example_observations, load_engine
@@ -76,7 +77,6 @@ def main() -> None:
     args = parser.parse_args()
 
     result: dict[str, object] = {
-        "benchmark": "steps",
         "threads": args.threads,
         "steps": list(STEPS),
     }
@@ -102,7 +102,7 @@ def main() -> None:
                 print(f"{label:<22}{row}  {slope:8.2f} {forward:8.2f} {ratio:7.3f}")
     result["max_step_over_forward_ratio"] = round(worst, 3)
     print(f"marginal step cost / one denoiser forward: at most {worst:.3f}")
-    print(json.dumps(result))
+    write_result("steps", result)
 
 
 if __name__ == "__main__":
