@@ -39,6 +39,7 @@ bench: install
 	$(PY) -m benchmarks.batching
 	$(PY) -m benchmarks.load
 	$(PY) -m benchmarks.steps
+	$(PY) -m benchmarks.render
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -140,8 +140,9 @@ def farthest_point_sampling(points: np.ndarray, k: int, rng: np.random.Generator
     return idx
 
 
-# Farthest point sampling runs on a random subset of at most this many times k points:
-# about 12 ms for 512 of 2,048 instead of 45 ms for 512 of a whole 9,000-point cloud.
+# Farthest point sampling runs on a random subset of at most this many times k points: its
+# cost grows with the candidates times k, and a whole cropped cloud holds thousands of points
+# (benchmarks.render times the builder with random and farthest-point sampling).
 FPS_CANDIDATES = 4
 
 
