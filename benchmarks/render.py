@@ -3,18 +3,21 @@
 Times ``env.step`` (zero action) state-only and with two cameras (agentview,
 robot0_eye_in_hand) at 84 and 128 px, with MuJoCo's default rendering and with the fast
 settings of ``clients.sim.rendering`` (no floor reflection, no multisampling). The candidates
-of one row group are built side by side and stepped alternately, one step each per round, so
-a slow spell of the machine hits them alike. Then depth and a 512-point cloud with the fast
+of one row group are timed in alternating blocks (``--steps`` steps of one environment, then
+the next; ``--rounds`` rounds), so a slow spell of the machine hits them alike; one
+environment exists at a time, because two offscreen GL contexts in one process do not both
+render. Then depth and a 512-point cloud with the fast
 settings, and the point-cloud builder alone (random and farthest-point sampling). Prints a
 table and, last, one JSON line (also written to results/benchmarks/render.json).
 
-    python -m benchmarks.render [--steps 40]
+    python -m benchmarks.render [--steps 20] [--rounds 3]
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
+import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -29,24 +32,32 @@ CAMERAS = ("agentview", "robot0_eye_in_hand")
 CLOUD = PointCloudConfig(num_points=512)
 
 
-def step_p50(envs: Mapping[str, dict[str, Any]], steps: int, warmup: int = 3) -> dict[str, float]:
-    """p50 ms of ``env.step`` for each of ``envs`` (name -> make_env kwargs), interleaved."""
-    made = {name: make_env("Lift", **kwargs) for name, kwargs in envs.items()}
+def _block(kwargs: dict[str, Any], steps: int, warmup: int = 3) -> list[float]:
+    """Build one environment, time ``steps`` zero-action steps (ms each), close it."""
+    env = make_env("Lift", **kwargs)
     try:
+        reset(env, 0)
         action = np.zeros(7)
-        for env in made.values():
-            reset(env, 0)
-        calls: dict[str, Callable[[], object]] = {
-            name: functools.partial(env.step, action) for name, env in made.items()
-        }
         for _ in range(warmup):
-            time_round(calls, {})
-        times: dict[str, list[float]] = {}
+            env.step(action)
+        times: list[float] = []
         for _ in range(steps):
-            time_round(calls, times)
+            t0 = time.perf_counter()
+            env.step(action)
+            times.append((time.perf_counter() - t0) * 1e3)
+        return times
     finally:
-        for env in made.values():
-            env.close()
+        env.close()
+
+
+def step_p50(envs: Mapping[str, dict[str, Any]], steps: int, rounds: int) -> dict[str, float]:
+    """p50 ms of ``env.step`` for each of ``envs`` (name -> make_env kwargs). One environment
+    at a time (two offscreen GL contexts in one process do not both render), in blocks of
+    ``steps`` that alternate between the candidates for ``rounds`` rounds."""
+    times: dict[str, list[float]] = {name: [] for name in envs}
+    for _ in range(rounds):
+        for name, kwargs in envs.items():
+            times[name] += _block(kwargs, steps)
     return {name: float(np.median(t)) for name, t in times.items()}
 
 
@@ -72,10 +83,11 @@ def builder_p50(runs: int = 50) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--steps", type=int, default=40, help="timed steps per environment")
+    parser.add_argument("--steps", type=int, default=20, help="timed steps per block")
+    parser.add_argument("--rounds", type=int, default=3, help="blocks per environment")
     args = parser.parse_args(argv)
-    print(f"MUJOCO_GL={gl_backend()}, {args.steps} steps each, p50 ms per env.step")
-    result: dict[str, object] = {"gl": gl_backend(), "steps": args.steps}
+    print(f"MUJOCO_GL={gl_backend()}, {args.rounds} x {args.steps} steps each, p50 ms per step")
+    result: dict[str, object] = {"gl": gl_backend(), "steps": args.steps, "rounds": args.rounds}
     for size in (84, 128):
         cams = {"cameras": CAMERAS, "image_size": size}
         p50 = step_p50(
@@ -85,6 +97,7 @@ def main(argv: list[str] | None = None) -> None:
                 "fast": {**cams, "fast_render": True},
             },
             args.steps,
+            args.rounds,
         )
         ratio = p50["fast"] / p50["default"]
         for name, ms in p50.items():
@@ -98,6 +111,7 @@ def main(argv: list[str] | None = None) -> None:
             "pointcloud": {"pointcloud": CLOUD},
         },
         args.steps,
+        args.rounds,
     )
     for name, ms in extra.items():
         result[f"84px_fast_{name}_step_p50_ms"] = round(ms, 3)
