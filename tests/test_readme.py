@@ -1,0 +1,114 @@
+"""The README's figures are the files' figures: every success rate or benchmark ratio it
+quotes next to a link to a results/ file equals that file, every evaluation summary it shows
+agrees with the committed report of the same model and seeds, and every link resolves."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.conftest import ROOT
+
+README = (ROOT / "README.md").read_text()
+LINK = re.compile(r"\]\(([^)#\s]+)(?:#[^)]*)?\)")
+# Pages written on other branches of the same change (the operating reference and the
+# numerics notes); linked already.
+PENDING = {ROOT / "docs" / "operations.md", ROOT / "docs" / "numerics.md"}
+
+
+def linked(line: str, base: Path = ROOT) -> list[Path]:
+    return [(base / target).resolve() for target in LINK.findall(line) if "://" not in target]
+
+
+def report(path: Path) -> dict[str, Any]:
+    return json.loads(path.read_text())
+
+
+def quoted_lines(kind: str) -> list[tuple[str, Path]]:
+    """(line, file) for each README line that links a results/ file of ``kind``
+    ("eval": evaluation reports, "benchmarks": benchmark results)."""
+    out = []
+    for line in README.splitlines():
+        for path in linked(line):
+            rel = path.relative_to(ROOT).as_posix() if path.is_relative_to(ROOT) else ""
+            if kind == "eval" and re.fullmatch(r"results/eval_[^/]+\.json", rel):
+                out.append((line, path))
+            if kind == "benchmarks" and rel.startswith("results/benchmarks/"):
+                out.append((line, path))
+    return out
+
+
+def test_quoted_success_rates_equal_their_reports() -> None:
+    lines = quoted_lines("eval")
+    assert len(lines) >= 4
+    quoted = 0
+    for line, path in lines:
+        r = report(path)
+        for percent, successes, episodes in re.findall(r"([\d.]+) % \((\d+)/(\d+)\)", line):
+            assert (int(successes), int(episodes)) == (r["successes"], r["episodes"]), line
+            decimals = len(percent.split(".")[1]) if "." in percent else 0
+            assert float(percent) == round(100 * r["success_rate"], decimals), line
+            quoted += 1
+    assert quoted >= 4  # the shipped model's three, the RGB policy's
+
+
+def test_quoted_benchmark_ratios_equal_their_files() -> None:
+    lines = quoted_lines("benchmarks")
+    assert len(lines) >= 5
+    for line, path in lines:
+        result = report(path)
+        pairs = re.findall(r"`([a-z0-9_]+)` = ([\d.]+)", line)
+        assert pairs, f"a benchmark row quotes no `key` = value: {line}"
+        for key, value in pairs:
+            assert key.endswith("ratio"), key  # only interleaved comparisons are quoted
+            assert float(value) == result[key], (path.name, key)
+
+
+SUMMARY = re.compile(
+    r"model +(\S+) \((\w+)\)\n.*?episodes +(\d+) \(seeds (\d+)\.\.(\d+)\)\n.*?"
+    r"success rate +([\d.]+) % \((\d+)/(\d+).*?\n"
+    r"mean episode length +([\d.]+) steps\n.*?requests +(\d+)",
+    re.S,
+)
+
+
+def covering_report(model: str, runtime: str, first: int, last: int) -> dict[str, Any]:
+    for path in sorted((ROOT / "results").glob("eval_*.json")):
+        r = report(path)
+        seeds = [e["seed"] for e in r["per_episode"]]
+        if (r["model"]["name"], r["model"]["runtime"]) == (model, runtime) and {
+            first,
+            last,
+        } <= set(seeds):
+            return r
+    raise AssertionError(f"no committed report of {model} ({runtime}) covers {first}..{last}")
+
+
+def test_shown_evaluation_output_agrees_with_the_reports() -> None:
+    """The `make demo` and `xil eval` outputs shown are what the committed reports hold for
+    those seeds: evaluations are seeded, so they replay exactly."""
+    blocks = SUMMARY.findall(README)
+    assert len(blocks) >= 2
+    for model, runtime, n, first, last, percent, successes, episodes, length, requests in blocks:
+        r = covering_report(model, runtime, int(first), int(last))
+        episodes_shown = [e for e in r["per_episode"] if int(first) <= e["seed"] <= int(last)]
+        assert len(episodes_shown) == int(n) == int(episodes)
+        assert int(successes) == sum(e["success"] for e in episodes_shown)
+        assert float(percent) == round(100 * int(successes) / int(n), 1)
+        assert float(length) == round(float(np.mean([e["length"] for e in episodes_shown])), 1)
+        if int(n) == r["episodes"]:
+            assert int(requests) == r["requests"]
+
+
+@pytest.mark.parametrize(
+    "page", [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))], ids=lambda p: p.name
+)
+def test_links_resolve(page: Path) -> None:
+    for line in page.read_text().splitlines():
+        for path in linked(line, page.parent):
+            assert path.exists() or path in PENDING, f"{page.name}: {path} does not exist"
