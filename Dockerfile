@@ -63,8 +63,8 @@ RUN set -e; \
     whl="$(ls /tmp/wheels/torch-"${TORCH_VERSION}"*.whl 2>/dev/null | head -n 1)"; \
     if [ -n "$whl" ]; then pip install "$whl"; \
     else pip install --extra-index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}+cpu"; fi
-# Serving needs none of torch's C++ headers, C++ unit-test binaries or CMake files (about
-# 190 MB; C++ extensions and torch.compile would). --build-arg TORCH_TRIM=0 keeps them.
+# Serving needs none of torch's C++ headers, C++ unit-test binaries or CMake files
+# (C++ extensions and torch.compile would). --build-arg TORCH_TRIM=0 keeps them.
 ARG TORCH_TRIM=1
 RUN if [ "${TORCH_TRIM}" = 1 ]; then \
         t="$(python -c 'import pathlib, torch; print(pathlib.Path(torch.__file__).parent)')" \
