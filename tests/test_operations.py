@@ -430,18 +430,23 @@ def test_unary_calls_wait_out_a_short_outage(tiny_model: Path, tmp_path: Path) -
 
 
 def test_concurrent_rpc_cap(slow_model: Path) -> None:
-    config = ServerConfig(port=0, max_concurrent_rpcs=1, max_workers=4)
+    config = ServerConfig(port=0, max_concurrent_rpcs=1, max_workers=8)
     server = PolicyServer({"slow": load_engine(slow_model, threads=1)}, config).start()
     try:
         window = observation(SPEC, (2,))
         with PolicyClient(server.target, timeout_s=120) as client:
             slow = threading.Thread(target=lambda: client.predict(window, steps=SLOW_STEPS))
             slow.start()
-            time.sleep(0.2)  # the one allowed RPC is in flight
+            wait_for(lambda: len(server.servicer.work) == 1)  # the one allowed request runs
             stub = pb_grpc.PolicyServiceStub(grpc.insecure_channel(server.target))
+            request = pb.PredictRequest(observations=tensors.encode_map(window))
             with pytest.raises(grpc.RpcError) as info:
-                stub.GetPolicyInfo(pb.GetPolicyInfoRequest(), timeout=10)
+                stub.Predict(request, timeout=10)
             assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            assert "limit of 1 requests in progress" in (info.value.details() or "")
+            # Info and health are not work: never charged to the cap.
+            assert stub.GetPolicyInfo(pb.GetPolicyInfoRequest(), timeout=10).model == "slow"
+            assert health_status(server.target) == health_pb2.HealthCheckResponse.SERVING
             slow.join()
             assert client.predict(window).actions.shape == (4, 7)  # capacity is back
     finally:

@@ -21,6 +21,7 @@ from xil.v1 import policy_pb2_grpc as pb_grpc
 from xil_server.runtime.engine import PolicyEngine
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.service import PolicyServer
+from xil_server.serving.sessions import chunk_generator
 
 TOKEN = "s3cret-token"
 AUTH = (("authorization", f"Bearer {TOKEN}"),)
@@ -123,18 +124,18 @@ def well_behaved(hardened: PolicyServer, tiny_engine: PolicyEngine) -> Iterator[
     frames = [observation(SPEC, seed=i) for i in range(6)]
     stop, failures, done = threading.Event(), [], [0]
 
-    def expected(i: int, rng: np.random.Generator) -> np.ndarray:
+    def expected(i: int) -> np.ndarray:
+        # A seeded episode's chunk at frame i draws its noise from (seed, i).
         window = {k: np.stack([frames[max(i - 1, 0)][k], frames[i][k]])[None] for k in frames[0]}
-        return tiny_engine.predict(window, 4, [rng]).actions[0]
+        return tiny_engine.predict(window, 4, [chunk_generator(77, i)]).actions[0]
 
     def run() -> None:
         with PolicyClient(hardened.target, token=TOKEN) as client:
             while not stop.is_set():
-                rng = np.random.default_rng(77)
                 with client.session(seed=77) as session:
                     for i, frame in enumerate(frames):
                         got = session.step(frame)
-                        want = expected(i, rng)
+                        want = expected(i)
                         if got is None or not np.allclose(got.actions, want, atol=1e-5):
                             failures.append(i)
                         done[0] += 1

@@ -16,6 +16,8 @@ from tests.conftest import SPEC, observation
 from xil import tensors
 from xil.v1 import policy_pb2 as pb
 from xil.v1 import policy_pb2_grpc as pb_grpc
+from xil_server.runtime.engine import PolicyEngine
+from xil_server.serving.sessions import chunk_generator
 
 HISTORY = 2  # tiny_config's obs_history
 
@@ -30,6 +32,10 @@ def client(server: str) -> PolicyClient:
 @pytest.fixture(scope="module")
 def stub(server: str) -> pb_grpc.PolicyServiceStub:
     return pb_grpc.PolicyServiceStub(grpc.insecure_channel(server))
+
+
+def rng(seed: int) -> np.random.Generator:
+    return np.random.default_rng(seed)
 
 
 def window(seed: int = 0) -> dict[str, np.ndarray]:
@@ -87,11 +93,13 @@ def test_health_and_reflection(server: str) -> None:
 
 
 @pytest.mark.parametrize("steps", [1, 4, 8, 16])
-def test_predict_step_counts(client: PolicyClient, steps: int) -> None:
+def test_predict_step_counts(client: PolicyClient, tiny_engine: PolicyEngine, steps: int) -> None:
+    # The server answers with the model's own actions at the requested step count: the same
+    # as the engine run in memory with the same seed (both alone: bit-identical).
     chunk = client.predict(window(), steps=steps, seed=0)
-    assert chunk.actions.shape == (4, 7)
+    want = tiny_engine.predict({k: v[None] for k, v in window().items()}, steps, [rng(0)])
     assert chunk.actions.dtype == np.float32
-    assert np.all(np.abs(chunk.actions) <= 1.0)
+    np.testing.assert_array_equal(chunk.actions, want.actions[0])
     assert chunk.denoising_steps == steps
 
 
@@ -193,7 +201,9 @@ def test_single_frame_accepted_only_when_history_is_one(stub: pb_grpc.PolicyServ
 # --------------------------------------------------------------------------- streams
 
 
-def test_stream_session_keeps_history_and_survives_bad_frames(client: PolicyClient) -> None:
+def test_stream_session_keeps_history_and_survives_bad_frames(
+    client: PolicyClient, tiny_engine: PolicyEngine
+) -> None:
     frames = [observation(SPEC, seed=i) for i in range(3)]
     with client.session(seed=5) as session:
         assert session.step(frames[0], predict=False) is None
@@ -208,14 +218,16 @@ def test_stream_session_keeps_history_and_survives_bad_frames(client: PolicyClie
         assert info.value.code == grpc.StatusCode.OUT_OF_RANGE
         assert session.step(frames[2]) is not None  # the session lives on
 
-    # The server's window is the last two frames: a stateless Predict with the same window
-    # and the same generator position gives the same chunk.
+    # The server's window is the last two frames, and a seeded episode's chunk at frame 1
+    # draws its noise from (seed, 1): the engine in memory with that window and generator
+    # gives the same chunk.
     with client.session(seed=5) as session:
         session.step(frames[0], predict=False)
         first = session.step(frames[1])
-    stacked = {k: np.stack([frames[0][k], frames[1][k]]) for k in frames[0]}
+    stacked = {k: np.stack([frames[0][k], frames[1][k]])[None] for k in frames[0]}
     assert first is not None
-    np.testing.assert_array_equal(first.actions, client.predict(stacked, seed=5).actions)
+    want = tiny_engine.predict(stacked, None, [chunk_generator(5, 1)]).actions[0]
+    np.testing.assert_array_equal(first.actions, want)
 
 
 def test_stream_frame_before_reset_and_raw_errors(stub: pb_grpc.PolicyServiceStub) -> None:

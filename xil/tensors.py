@@ -47,6 +47,13 @@ def decode(msg: pb.Tensor, name: str = "tensor", max_elements: int = 1 << 26) ->
         raise TensorError(f"{name}: rank {len(shape)} exceeds the maximum of {MAX_RANK}")
     if any(d < 0 for d in shape):
         raise TensorError(f"{name}: negative dimension in shape {list(shape)}")
+    # Each dimension on its own too: a zero elsewhere makes the product small, but numpy
+    # cannot even describe a shape like [0, 2**62, 2**62].
+    if any(d > max_elements for d in shape):
+        raise TensorTooLarge(
+            f"{name}: dimension {max(shape)} of shape {list(shape)} alone would exceed the "
+            f"limit of {max_elements} elements"
+        )
     count = 1
     for d in shape:
         count *= d
@@ -58,7 +65,10 @@ def decode(msg: pb.Tensor, name: str = "tensor", max_elements: int = 1 << 26) ->
             f"{name}: {len(msg.data)} data bytes do not match shape {list(shape)} of "
             f"{msg.dtype} ({expected} bytes expected)"
         )
-    return np.frombuffer(msg.data, dtype=dtype).reshape(shape)
+    try:
+        return np.frombuffer(msg.data, dtype=dtype).reshape(shape)
+    except ValueError as err:  # a shape numpy cannot represent, whatever its byte count
+        raise TensorError(f"{name}: shape {list(shape)} cannot be represented ({err})") from None
 
 
 def encode_map(arrays: dict[str, np.ndarray]) -> dict[str, pb.Tensor]:

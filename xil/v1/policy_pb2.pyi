@@ -144,12 +144,14 @@ class StreamRequest(_message.Message):
     def __init__(self, reset: _Optional[_Union[Reset, _Mapping]] = ..., frame: _Optional[_Union[Frame, _Mapping]] = ...) -> None: ...
 
 class Reset(_message.Message):
-    __slots__ = ("instruction", "options")
+    __slots__ = ("instruction", "options", "start_frame_index")
     INSTRUCTION_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
+    START_FRAME_INDEX_FIELD_NUMBER: _ClassVar[int]
     instruction: str
     options: RequestOptions
-    def __init__(self, instruction: _Optional[str] = ..., options: _Optional[_Union[RequestOptions, _Mapping]] = ...) -> None: ...
+    start_frame_index: int
+    def __init__(self, instruction: _Optional[str] = ..., options: _Optional[_Union[RequestOptions, _Mapping]] = ..., start_frame_index: _Optional[int] = ...) -> None: ...
 
 class Frame(_message.Message):
     __slots__ = ("observations", "predict", "options")

@@ -2,7 +2,8 @@
 
 Clients send ``authorization: Bearer <token>`` metadata. Health checks and reflection stay
 open, so load balancers and grpcurl work without a token; every PolicyService method needs
-one.
+one. The decision is made from the call's metadata, before the call is handed a thread or
+its message is read (gRPC runs interceptors when the call arrives).
 """
 
 from __future__ import annotations
@@ -49,22 +50,15 @@ class TokenAuthInterceptor(grpc.ServerInterceptor):
             else "invalid bearer token"
         )
 
-        def refuse(request: Any, context: grpc.ServicerContext) -> Any:
-            context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+        return refusal(grpc.StatusCode.UNAUTHENTICATED, message)
 
-        # Same shape of handler as the real one, so streaming methods are refused too.
-        if handler.unary_unary:
-            return grpc.unary_unary_rpc_method_handler(
-                refuse, handler.request_deserializer, handler.response_serializer
-            )
-        if handler.stream_stream:
-            return grpc.stream_stream_rpc_method_handler(
-                refuse, handler.request_deserializer, handler.response_serializer
-            )
-        if handler.unary_stream:
-            return grpc.unary_stream_rpc_method_handler(
-                refuse, handler.request_deserializer, handler.response_serializer
-            )
-        return grpc.stream_unary_rpc_method_handler(
-            refuse, handler.request_deserializer, handler.response_serializer
-        )
+
+def refusal(code: grpc.StatusCode, message: str) -> grpc.RpcMethodHandler:
+    """A handler that refuses at once, whatever the method's shape. Stream-shaped and
+    without a deserializer: gRPC hands it the call without waiting for (or parsing) the
+    request message, so a refused client that never sends its message holds nothing."""
+
+    def refuse(requests: Any, context: grpc.ServicerContext) -> Any:
+        context.abort(code, message)
+
+    return grpc.stream_stream_rpc_method_handler(refuse)

@@ -2,19 +2,33 @@
 model never runs in an RPC thread and never blocks other models, health or info calls.
 
 Greedy by default (``max_wait_ms`` 0): a request that finds the worker idle runs at once;
-requests that arrive while a batch is running form the next batch, up to ``max_batch_size``,
-grouped by step count. Each request keeps its own noise generator, so a seeded request gets
-the same actions whatever it was batched with. A request whose deadline passed while queued
-is not run.
+requests that arrive while a batch is running form the next batch, up to ``max_batch_size``.
+A batch holds one step count; step counts take turns (round robin), so a request waits for
+at most the batch in progress plus one batch of each other step count, never for every
+queued request of a slower step count.
+
+Guarantees (docs/operations.md):
+
+* the queue is bounded (``max_queue`` requests; beyond: RESOURCE_EXHAUSTED);
+* a request whose deadline passed or whose client cancelled is not run;
+* each request keeps its own noise generator: a seeded request draws the same noise alone or
+  batched (its actions agree to float32 rounding, see the operations page);
+* a batch that fails is retried row by row, so one bad request fails alone;
+* a row whose actions are not finite is refused (INTERNAL naming the model) and counted;
+* the worker is supervised: an error outside a batch is logged, the model's health turns
+  NOT_SERVING, the jobs in hand fail, and the worker restarts (health SERVING again);
+* ``close`` fails every pending request (UNAVAILABLE).
 """
 
 from __future__ import annotations
 
-import queue
+import contextlib
+import logging
 import threading
 import time
-from collections import defaultdict
-from concurrent.futures import Future
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import CancelledError, Future, InvalidStateError
 from dataclasses import dataclass, field
 
 import grpc
@@ -23,6 +37,9 @@ import numpy as np
 from xil_server.runtime.engine import PolicyEngine
 from xil_server.serving.metrics import Metrics
 from xil_server.serving.validation import RequestError
+
+log = logging.getLogger("xil.serve")
+RESTART_DELAY_S = 0.1
 
 
 @dataclass
@@ -43,6 +60,10 @@ class Job:
     future: Future[Result] = field(default_factory=Future)
 
 
+def unavailable(message: str) -> RequestError:
+    return RequestError(grpc.StatusCode.UNAVAILABLE, message)
+
+
 class Batcher:
     def __init__(
         self,
@@ -51,69 +72,203 @@ class Batcher:
         metrics: Metrics,
         max_batch_size: int = 16,
         max_wait_ms: float = 0.0,
+        max_queue: int = 1024,
+        on_health: Callable[[bool], None] = lambda serving: None,
     ) -> None:
         self.name = name
         self.engine = engine
         self.metrics = metrics
         self.max_batch_size = max_batch_size
         self.max_wait_s = max_wait_ms / 1e3
-        self.jobs: queue.Queue[Job | None] = queue.Queue()
-        self.thread = threading.Thread(target=self._loop, name=f"batcher-{name}", daemon=True)
+        self.max_queue = max_queue
+        self.on_health = on_health
+        self._cond = threading.Condition()
+        self._queues: dict[int, deque[Job]] = {}  # by step count
+        self._turns: deque[int] = deque()  # step counts with queued work, in turn order
+        self._queued = 0
+        self._closed = False
+        self._in_hand: list[Job] = []  # the batch being run (failed if the worker dies)
+        self.restarts = 0
+        self.thread = threading.Thread(target=self._supervise, name=f"batcher-{name}", daemon=True)
         self.thread.start()
 
+    # ------------------------------------------------------------------ the RPC side
+
     def submit(self, job: Job) -> Future[Result]:
-        self.jobs.put(job)
+        with self._cond:
+            if self._closed:
+                raise unavailable(f"model {self.name!r} is shutting down: retry elsewhere")
+            if self._queued >= self.max_queue:
+                raise RequestError(
+                    grpc.StatusCode.RESOURCE_EXHAUSTED,
+                    f"model {self.name!r} has {self._queued} requests queued (the limit): "
+                    "retry later",
+                )
+            queue = self._queues.setdefault(job.steps, deque())
+            if not queue:
+                self._turns.append(job.steps)
+            queue.append(job)
+            self._queued += 1
+            self._cond.notify_all()
         return job.future
 
-    def close(self) -> None:
-        self.jobs.put(None)
-        self.thread.join(timeout=10)
+    def __len__(self) -> int:
+        with self._cond:
+            return self._queued
 
-    def _collect(self, first: Job) -> list[Job]:
-        jobs = [first]
-        until = time.monotonic() + self.max_wait_s
-        while len(jobs) < self.max_batch_size:
+    def close(self) -> None:
+        """Stop the worker after its batch in progress; every queued request fails."""
+        with self._cond:
+            self._closed = True
+            pending = [job for queue in self._queues.values() for job in queue]
+            self._queues.clear()
+            self._turns.clear()
+            self._queued = 0
+            self._cond.notify_all()
+        for job in pending:
+            fail(job, unavailable(f"model {self.name!r} is shutting down: retry elsewhere"))
+        self.thread.join(timeout=1.0)  # a batch in progress finishes on its own (daemon)
+
+    # ------------------------------------------------------------------ the worker
+
+    def _supervise(self) -> None:
+        while not self._closed:
             try:
-                wait = until - time.monotonic()
-                job = self.jobs.get(timeout=wait) if wait > 0 else self.jobs.get_nowait()
-            except queue.Empty:
-                break
-            if job is None:
-                self.jobs.put(None)  # let the loop see the stop signal after this batch
-                break
-            jobs.append(job)
-        return jobs
+                self._loop()
+            except BaseException as err:
+                log.exception("model %s: batching worker failed; restarting", self.name)
+                self.on_health(False)
+                for job in self._in_hand:
+                    fail(job, RequestError(grpc.StatusCode.INTERNAL, f"model {self.name!r}: "
+                                           f"the batching worker failed ({type(err).__name__})"))  # fmt: skip
+                self._in_hand = []
+                self.restarts += 1
+                time.sleep(RESTART_DELAY_S)
+                if not self._closed:
+                    self.on_health(True)
 
     def _loop(self) -> None:
-        while (first := self.jobs.get()) is not None:
-            by_steps: dict[int, list[Job]] = defaultdict(list)
-            for job in self._collect(first):
-                by_steps[job.steps].append(job)
-            for steps, jobs in by_steps.items():
-                self._run(steps, jobs)
+        while (batch := self._next_batch()) is not None:
+            self._in_hand = batch
+            self._run(batch[0].steps, batch)
+            self._in_hand = []
 
-    def _run(self, steps: int, jobs: list[Job]) -> None:
+    def _next_batch(self) -> list[Job] | None:
+        """Up to max_batch_size jobs of the step count whose turn it is; None once closed."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._closed or self._queued > 0)
+            if self._closed:
+                return None
+            steps = self._turns[0]
+            queue = self._queues[steps]
+            until = queue[0].enqueued + self.max_wait_s
+            while len(queue) < self.max_batch_size and not self._closed:
+                wait = until - time.monotonic()
+                if wait <= 0:
+                    break
+                self._cond.wait(timeout=wait)
+            if self._closed:
+                return None
+            batch = [queue.popleft() for _ in range(min(len(queue), self.max_batch_size))]
+            self._queued -= len(batch)
+            self._turns.popleft()
+            if queue:
+                self._turns.append(steps)  # the rest waits for the other step counts' turn
+            else:
+                del self._queues[steps]
+            return batch
+
+    def _live(self, jobs: list[Job]) -> list[Job]:
+        """Jobs still wanted: not cancelled by their client, deadline not passed."""
         now = time.monotonic()
         live = []
         for job in jobs:
+            if not job.future.set_running_or_notify_cancel():
+                continue  # the client cancelled or gave up
             if job.deadline is not None and now > job.deadline:
-                job.future.set_exception(
-                    RequestError(grpc.StatusCode.DEADLINE_EXCEEDED, "deadline passed in the queue")
-                )
-            else:
-                self.metrics.latency.labels(self.name, "queue").observe(now - job.enqueued)
-                live.append(job)
+                fail(job, RequestError(grpc.StatusCode.DEADLINE_EXCEEDED,
+                                       "deadline passed in the queue"))  # fmt: skip
+                continue
+            self.metrics.latency.labels(self.name, "queue").observe(now - job.enqueued)
+            live.append(job)
+        return live
+
+    def _run(self, steps: int, jobs: list[Job]) -> None:
+        live = self._live(jobs)
         if not live:
             return
         try:
-            obs = {k: np.concatenate([j.window[k] for j in live]) for k in live[0].window}
-            instructions = [j.instruction for j in live]
-            pred = self.engine.predict(obs, steps, [j.rng for j in live], instructions)
-        except Exception as err:  # a model failure fails this batch, not the server
+            pred = self._predict(steps, live)
+        except Exception as err:  # a failed batch: each row again alone, so one bad row fails alone
+            if len(live) == 1:
+                fail(live[0], self._internal(err))
+                return
             for job in live:
-                job.future.set_exception(err)
+                try:
+                    self._deliver([job], self._predict(steps, [job]))
+                except Exception as row_err:
+                    fail(job, self._internal(row_err))
             return
+        self._deliver(live, pred)
+
+    def _predict(self, steps: int, jobs: list[Job]) -> tuple[np.ndarray, float]:
+        obs = {k: np.concatenate([j.window[k] for j in jobs]) for k in jobs[0].window}
+        instructions = [j.instruction for j in jobs]
+        pred = self.engine.predict(obs, steps, [j.rng for j in jobs], instructions)
         self.metrics.latency.labels(self.name, "inference").observe(pred.inference_ms / 1e3)
-        self.metrics.batch_size.labels(self.name).observe(len(live))
-        for i, job in enumerate(live):
-            job.future.set_result(Result(pred.actions[i], pred.inference_ms, len(live)))
+        self.metrics.batch_size.labels(self.name).observe(len(jobs))
+        return pred.actions, pred.inference_ms
+
+    def _deliver(self, jobs: list[Job], pred: tuple[np.ndarray, float]) -> None:
+        actions, inference_ms = pred
+        finite = np.isfinite(actions.reshape(len(jobs), -1)).all(axis=1)
+        for i, job in enumerate(jobs):
+            if finite[i]:
+                job.future.set_result(Result(actions[i], inference_ms, len(jobs)))
+                continue
+            self.metrics.nonfinite.labels(self.name).inc()
+            bad = int((~np.isfinite(actions[i])).sum())
+            fail(job, RequestError(
+                grpc.StatusCode.INTERNAL,
+                f"model {self.name!r} produced {bad} non-finite action values for this request; "
+                "refused (the server never returns a non-finite action)",
+            ))  # fmt: skip
+
+    def _internal(self, err: Exception) -> RequestError:
+        if isinstance(err, RequestError):
+            return err
+        log.error("model %s: inference failed: %s: %s", self.name, type(err).__name__, err)
+        return RequestError(
+            grpc.StatusCode.INTERNAL, f"model {self.name!r} failed on this request: {err}"
+        )
+
+
+def fail(job: Job, err: Exception) -> None:
+    """Fail a job's future unless it already has an outcome (cancelled, or delivered)."""
+    with contextlib.suppress(InvalidStateError):  # the client cancelled it meanwhile
+        job.future.set_exception(err)
+
+
+def wait_result(
+    future: Future[Result], deadline: float | None, alive: Callable[[], bool], model: str
+) -> Result:
+    """Wait for ``future`` until ``deadline`` (time.monotonic) while ``alive()`` holds (the
+    client is still there); on either, the queued job is cancelled and the RPC gets its
+    status. ``poll_s`` bounds how late a client's cancel is noticed."""
+    poll_s = 0.1
+    while True:
+        timeout = poll_s if deadline is None else min(poll_s, max(0.0, deadline - time.monotonic()))
+        try:
+            return future.result(timeout=timeout)
+        except TimeoutError:
+            pass
+        except CancelledError:
+            raise RequestError(grpc.StatusCode.CANCELLED, "the request was cancelled") from None
+        if not alive():
+            future.cancel()
+            raise RequestError(grpc.StatusCode.CANCELLED, "the client cancelled the request")
+        if deadline is not None and time.monotonic() >= deadline:
+            future.cancel()
+            raise RequestError(
+                grpc.StatusCode.DEADLINE_EXCEEDED, f"deadline passed waiting for model {model!r}"
+            )

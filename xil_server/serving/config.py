@@ -37,6 +37,9 @@ class BatchingConfig(Strict):
     max_wait_ms: float = Field(
         0.0, ge=0, description="how long a batch waits to fill up; 0: greedy (see batcher)"
     )
+    max_queue: int = Field(
+        1024, ge=1, description="queued requests per model; beyond: RESOURCE_EXHAUSTED"
+    )
 
 
 class SessionLimits(Strict):
@@ -51,7 +54,12 @@ class ServerConfig(Strict):
     models: Path | None = Field(None, description="a repository: one model per subdirectory")
     model_name: str | None = Field(None, description="name of `model` (default: its config name)")
     default_model: str | None = Field(None, description="model of requests that name none")
-    threads: int | None = Field(1, ge=1, description="runtime intra-op threads per model")
+    threads: int | None = Field(
+        1,
+        ge=1,
+        description="runtime intra-op threads: each ONNX model's own; torch's are one "
+        "process-wide pool shared by the torch models",
+    )
     instruction_cache: int = Field(
         DEFAULT_INSTRUCTION_CACHE,
         ge=1,
@@ -60,8 +68,21 @@ class ServerConfig(Strict):
     device: str = "cpu"
     max_message_bytes: int = Field(64 << 20, ge=1024, description="both directions")
     max_tensor_elements: int = Field(1 << 24, ge=1)
-    max_concurrent_rpcs: int = Field(512, ge=1, description="beyond: RESOURCE_EXHAUSTED")
-    max_workers: int = Field(600, ge=1, description="RPC threads (one per active stream)")
+    max_concurrent_rpcs: int = Field(
+        512,
+        ge=1,
+        description="requests in progress (counted once their message arrived; health and "
+        "info never); beyond: RESOURCE_EXHAUSTED",
+    )
+    max_workers: int = Field(
+        600,
+        ge=4,
+        description="RPC threads (one per call in progress or open stream); a share is "
+        "kept for health checks",
+    )
+    first_message_s: float = Field(
+        10.0, gt=0, description="a call whose request message has not arrived by then is dropped"
+    )
     batching: BatchingConfig = BatchingConfig()
     sessions: SessionLimits = SessionLimits()
     auth_tokens: tuple[str, ...] = Field((), description="accepted bearer tokens; empty: no auth")
@@ -79,6 +100,15 @@ class ServerConfig(Strict):
             raise ValueError(f"models: {self.models} is not a directory")
         if self.auth_token_file is not None and not Path(self.auth_token_file).is_file():
             raise ValueError(f"auth_token_file: {self.auth_token_file} is not a file")
+        if any(not t.strip() for t in self.auth_tokens):
+            raise ValueError("auth_tokens: an empty token would accept an empty bearer token")
+        if self.auth_token_file is not None and not self._file_tokens():
+            # A configured token source that yields no token must not silently turn
+            # authentication off.
+            raise ValueError(
+                f"auth_token_file: {self.auth_token_file} holds no token (only blank lines): "
+                "refusing to start without authentication"
+            )
         if self.max_concurrent_rpcs > self.max_workers:
             raise ValueError(
                 f"max_concurrent_rpcs ({self.max_concurrent_rpcs}) exceeds max_workers "
@@ -86,12 +116,23 @@ class ServerConfig(Strict):
             )
         return self
 
+    def _file_tokens(self) -> set[str]:
+        if self.auth_token_file is None:
+            return set()
+        lines = Path(self.auth_token_file).read_text().splitlines()
+        return {line.strip() for line in lines if line.strip()}
+
     def tokens(self) -> frozenset[str]:
-        tokens = set(self.auth_tokens)
-        if self.auth_token_file is not None:
-            lines = Path(self.auth_token_file).read_text().splitlines()
-            tokens.update(line.strip() for line in lines if line.strip())
-        return frozenset(tokens)
+        """Accepted tokens; empty means authentication is off (no token source configured)."""
+        return frozenset(set(self.auth_tokens) | self._file_tokens())
+
+    def auth_configured(self) -> bool:
+        return bool(self.auth_tokens) or self.auth_token_file is not None
+
+    @property
+    def health_reserve(self) -> int:
+        """RPC threads PolicyService calls never take, so health checks always find one."""
+        return min(16, self.max_workers // 4)
 
 
 class ConfigError(ValueError):

@@ -48,6 +48,17 @@ class Metrics:
             registry=self.registry,
         )  # fmt: skip
 
+        self.nonfinite = Counter(
+            "xil_nonfinite_actions_total",
+            "Requests refused because the model produced non-finite actions",
+            ["model"],
+            registry=self.registry,
+        )
+        self.worker_restarts = Counter(
+            "xil_batcher_restarts_total", "Batching worker restarts after a failure", ["model"],
+            registry=self.registry,
+        )  # fmt: skip
+
     def serve_http(self, port: int, host: str = "127.0.0.1") -> int:
         """Expose /metrics; returns the bound port (0 picks a free one)."""
         server, _thread = start_http_server(port, host, registry=self.registry)

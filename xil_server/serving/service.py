@@ -1,5 +1,9 @@
 """The ``xil.v1.PolicyService`` servicer and :class:`PolicyServer`, the gRPC server around it
-(health, reflection, auth, TLS, limits, metrics, batching, sessions, drain)."""
+(health, reflection, auth, TLS, limits, metrics, batching, sessions, drain).
+
+How calls hold threads and slots, and why the methods are registered by hand with raw bytes:
+see :mod:`xil_server.serving.calls` and docs/operations.md.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +14,7 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent import futures
 from contextlib import contextmanager
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import grpc
 import numpy as np
@@ -19,21 +23,36 @@ from grpc_reflection.v1alpha import reflection
 
 from xil import tensors
 from xil.v1 import policy_pb2 as pb
-from xil.v1 import policy_pb2_grpc as pb_grpc
+from xil_server.checkpoint import CheckpointError
 from xil_server.config import LanguageConfig, TaskEmbeddingConfig
 from xil_server.language import InstructionError, example_instructions
 from xil_server.runtime.engine import PolicyEngine, example_observations
 from xil_server.samplers import StepRangeError
 from xil_server.serving.auth import TokenAuthInterceptor
-from xil_server.serving.batcher import Batcher, Job
-from xil_server.serving.config import ServerConfig
+from xil_server.serving.batcher import Batcher, Job, wait_result
+from xil_server.serving.calls import (
+    Limit,
+    RateLimitedLog,
+    Watchdog,
+    first_message,
+    parse,
+    raw_handlers,
+)
+from xil_server.serving.config import ConfigError, ServerConfig
 from xil_server.serving.metrics import Metrics
 from xil_server.serving.sessions import Session, SessionRegistry
-from xil_server.serving.validation import RequestError, decode_frame, decode_window, invalid
+from xil_server.serving.validation import (
+    RequestError,
+    decode_frame,
+    decode_window,
+    echo,
+    invalid,
+)
 
 log = logging.getLogger("xil.serve")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
 T = TypeVar("T")
+WARM_UP_S = 600.0  # the warm-up's wait for its first batch (a slow model on a busy machine)
 
 
 def model_health_name(model: str) -> str:
@@ -115,11 +134,14 @@ class ModelHandle:
         context: grpc.ServicerContext | None,
         instruction: str = "",
     ) -> pb.ActionChunk:
-        remaining = context.time_remaining() if context is not None else None
+        """Queue one request and wait for it, within the call's deadline and while its
+        client is there (a cancel or a passed deadline also cancels the queued job)."""
+        remaining = context.time_remaining() if context is not None else WARM_UP_S
         deadline = time.monotonic() + remaining if remaining is not None else None
         steps = self.check_steps(steps)
         job = Job(window, steps, rng, deadline, self.check_instruction(instruction))
-        result = self.batcher.submit(job).result()
+        alive = context.is_active if context is not None else (lambda: True)
+        result = wait_result(self.batcher.submit(job), deadline, alive, self.name)
         return pb.ActionChunk(
             actions=tensors.encode(result.actions),
             denoising_steps=job.steps,
@@ -131,10 +153,19 @@ class ModelHandle:
         obs = example_observations(self.engine.meta, self.engine.normalizer, 1)
         language = self.engine.config.language()
         instruction = example_instructions(language, 1)[0] if language is not None else ""
-        self.predict(obs, None, np.random.default_rng(0), None, instruction)
+        try:
+            chunk = self.predict(obs, None, np.random.default_rng(0), None, instruction)
+        except RequestError as err:
+            raise CheckpointError(
+                f"model {self.name!r}: the warm-up request failed: {err}"
+            ) from None
+        if not np.isfinite(tensors.decode(chunk.actions)).all():  # the batcher refuses these
+            raise CheckpointError(f"model {self.name!r}: the warm-up actions are not finite")
 
 
-class PolicyServicer(pb_grpc.PolicyServiceServicer):
+class PolicyServicer:
+    """The four methods, stream-shaped over raw bytes (see :func:`handlers`)."""
+
     def __init__(
         self,
         models: dict[str, ModelHandle],
@@ -151,6 +182,28 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         self.draining = threading.Event()
         self._in_flight = 0
         self._idle = threading.Condition()
+        # PolicyService calls holding an RPC thread: never all of them (health keeps some).
+        self.threads = Limit(config.max_workers - config.health_reserve, "concurrent calls")
+        # Requests being worked on, counted once their message arrived.
+        self.work = Limit(config.max_concurrent_rpcs, "requests in progress")
+        self.watchdog = Watchdog()
+        self.refusals = RateLimitedLog()
+
+    def handlers(self) -> grpc.GenericRpcHandler:
+        def serialize(message: Any) -> bytes:
+            return bytes(message.SerializeToString())
+
+        unary: dict[str, tuple[Any, Callable[[Any, grpc.ServicerContext], Any]]] = {
+            "GetPolicyInfo": (pb.GetPolicyInfoRequest, self.get_policy_info),
+            "ListPolicies": (pb.ListPoliciesRequest, self.list_policies),
+            "Predict": (pb.PredictRequest, self.predict),
+        }
+        methods: dict[str, tuple[Callable[..., Any], Callable[[Any], bytes]]] = {
+            name: (self._unary(name, message_type, body), serialize)
+            for name, (message_type, body) in unary.items()
+        }
+        methods["StreamActions"] = (self.stream_actions, serialize)
+        return raw_handlers(SERVICE_NAME, methods)
 
     @contextmanager
     def in_flight(self) -> Iterator[None]:
@@ -175,7 +228,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         if handle is None:
             raise RequestError(
                 grpc.StatusCode.NOT_FOUND,
-                f"model {name!r} is not served; available: {', '.join(sorted(self.models))}",
+                f"model {echo(name)} is not served; available: {', '.join(sorted(self.models))}",
             )
         return handle
 
@@ -185,126 +238,179 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
                 grpc.StatusCode.UNAVAILABLE, "the server is draining: retry elsewhere"
             )
 
-    def _unary(self, method: str, context: grpc.ServicerContext, body: Callable[[], T]) -> T:
-        """Run ``body``; a RequestError becomes the RPC's status. Counts every outcome."""
-        try:
-            result = body()
-        except RequestError as err:
-            self.metrics.responses.labels(method, err.code.name).inc()
-            context.abort(err.code, err.message)
-        self.metrics.responses.labels(method, "OK").inc()
-        return result
+    def _first(
+        self, requests: Iterator[bytes], context: grpc.ServicerContext, method: str
+    ) -> bytes | None:
+        return first_message(requests, context, self.watchdog, self.config.first_message_s)
+
+    def _internal(self, method: str, err: Exception) -> RequestError:
+        """An unexpected error: one rate-limited log line, INTERNAL to the client."""
+        self.refusals.warning("%s: internal error %s: %s", method, type(err).__name__, err)
+        return RequestError(grpc.StatusCode.INTERNAL, f"internal error: {type(err).__name__}")
+
+    def _unary(
+        self, method: str, message_type: Any, body: Callable[[Any, grpc.ServicerContext], T]
+    ) -> Callable[[Iterator[bytes], grpc.ServicerContext], Iterator[T]]:
+        """The stream-shaped behavior of a unary method: read and parse its one message,
+        run ``body``; a RequestError becomes the call's status. Counts every outcome."""
+
+        def behavior(requests: Iterator[bytes], context: grpc.ServicerContext) -> Iterator[T]:
+            try:
+                with self.threads.hold():
+                    request = parse(message_type, self._first(requests, context, method), method)
+                    result = body(request, context)
+            except RequestError as err:
+                self.metrics.responses.labels(method, err.code.name).inc()
+                if err.code == grpc.StatusCode.INVALID_ARGUMENT and "valid xil" in err.message:
+                    self.refusals.warning("%s from %s: %s", method, context.peer(), err.message)
+                context.abort(err.code, err.message)
+            except Exception as err:
+                error = self._internal(method, err)
+                self.metrics.responses.labels(method, error.code.name).inc()
+                context.abort(error.code, error.message)
+            self.metrics.responses.labels(method, "OK").inc()
+            return iter((result,))
+
+        return behavior
 
     def _codec(self, model: str, start: float) -> None:
         self.metrics.latency.labels(model, "codec").observe(time.perf_counter() - start)
 
     # ------------------------------------------------------------------ RPCs
 
-    def GetPolicyInfo(
+    def get_policy_info(
         self, request: pb.GetPolicyInfoRequest, context: grpc.ServicerContext
     ) -> pb.PolicyInfo:
-        return self._unary("GetPolicyInfo", context, lambda: self.model(request.model).info)
+        return self.model(request.model).info
 
-    def ListPolicies(
+    def list_policies(
         self, request: pb.ListPoliciesRequest, context: grpc.ServicerContext
     ) -> pb.ListPoliciesResponse:
         infos = [self.models[name].info for name in sorted(self.models)]
-        return self._unary(
-            "ListPolicies",
-            context,
-            lambda: pb.ListPoliciesResponse(policies=infos, default_model=self.default),
-        )
+        return pb.ListPoliciesResponse(policies=infos, default_model=self.default)
 
-    def Predict(
+    def predict(
         self, request: pb.PredictRequest, context: grpc.ServicerContext
     ) -> pb.PredictResponse:
         with self.in_flight():
-            return self._predict(request, context)
-
-    def _predict(
-        self, request: pb.PredictRequest, context: grpc.ServicerContext
-    ) -> pb.PredictResponse:
-        def body() -> pb.PredictResponse:
             self._refuse_if_draining()
-            start = time.perf_counter()
-            handle = self.model(request.options.model)
-            window = decode_window(
-                request.observations,
-                handle.engine.spec,
-                handle.engine.config.obs_history,
-                self.config.max_tensor_elements,
-            )
-            opts = request.options
-            steps = opts.denoising_steps if opts.HasField("denoising_steps") else None
-            rng = np.random.default_rng(opts.seed if opts.HasField("seed") else None)
-            self._codec(handle.name, start)
-            chunk = handle.predict(window, steps, rng, context, request.instruction)
-            return pb.PredictResponse(chunk=chunk)
+            with self.work.hold():
+                start = time.perf_counter()
+                handle = self.model(request.options.model)
+                engine = handle.engine
+                window = decode_window(
+                    request.observations,
+                    engine.spec,
+                    engine.config.obs_history,
+                    self.config.max_tensor_elements,
+                    engine.normalizer.observations,
+                )
+                opts = request.options
+                steps = opts.denoising_steps if opts.HasField("denoising_steps") else None
+                rng = np.random.default_rng(opts.seed if opts.HasField("seed") else None)
+                self._codec(handle.name, start)
+                chunk = handle.predict(window, steps, rng, context, request.instruction)
+                return pb.PredictResponse(chunk=chunk)
 
-        return self._unary("Predict", context, body)
-
-    def StreamActions(
-        self, request_iterator: Iterator[pb.StreamRequest], context: grpc.ServicerContext
-    ) -> Iterator[pb.StreamResponse]:
-        with self.in_flight():
-            yield from self._stream(request_iterator, context)
-
-    def _stream(
-        self, request_iterator: Iterator[pb.StreamRequest], context: grpc.ServicerContext
+    def stream_actions(
+        self, requests: Iterator[bytes], context: grpc.ServicerContext
     ) -> Iterator[pb.StreamResponse]:
         try:
-            self._refuse_if_draining()
-            sid = self.sessions.open(context)
+            with self.threads.hold(), self.in_flight():
+                self._refuse_if_draining()
+                first = self._first(requests, context, "StreamActions")
+                if first is None:
+                    return  # the client closed without sending anything
+                sid = self.sessions.open(context)
+                try:
+                    stream = _Stream(self, context, sid)
+                    yield stream.respond(first)
+                    for raw in requests:
+                        yield stream.respond(raw)
+                finally:  # whatever ends the stream (grpcio may lose its termination callback)
+                    self.sessions.close(sid)
         except RequestError as err:
             self.metrics.responses.labels("StreamActions", err.code.name).inc()
             context.abort(err.code, err.message)
-        handle: ModelHandle | None = None
-        session: Session | None = None
-        for request in request_iterator:
-            self.sessions.touch(sid)
-            try:
-                if request.HasField("reset"):
-                    new = self.model(request.reset.options.model)
-                    # Refused at the reset, not at every frame; a refused reset changes nothing.
-                    new.check_instruction(request.reset.instruction)
-                    handle, session = new, Session(new.engine.config.obs_history)
-                    session.reset(request.reset.instruction, request.reset.options)
-                    response = pb.StreamResponse(frame_index=-1, ack=True)
-                elif request.HasField("frame"):
-                    if handle is None or session is None:
-                        raise RequestError(
-                            grpc.StatusCode.FAILED_PRECONDITION,
-                            "send a reset before the first frame of a session",
-                        )
-                    response = self._frame(handle, session, request.frame, context)
-                else:
-                    raise RequestError(
-                        grpc.StatusCode.INVALID_ARGUMENT, "empty stream request: set reset or frame"
-                    )
-                self.metrics.responses.labels("StreamActions", "OK").inc()
-            except RequestError as err:
-                self.metrics.responses.labels("StreamActions", err.code.name).inc()
-                index = session.frame_index + 1 if session else 0
-                error = pb.Error(code=err.code.value[0], message=err.message)
-                response = pb.StreamResponse(frame_index=index, error=error)
-            yield response
 
-    def _frame(
-        self, handle: ModelHandle, session: Session, frame: pb.Frame, context: grpc.ServicerContext
-    ) -> pb.StreamResponse:
+
+class _Stream:
+    """One open StreamActions call: its session, and one response per request."""
+
+    def __init__(self, servicer: PolicyServicer, context: grpc.ServicerContext, sid: int) -> None:
+        self.servicer = servicer
+        self.context = context
+        self.sid = sid
+        self.handle: ModelHandle | None = None
+        self.session: Session | None = None
+
+    def respond(self, raw: bytes) -> pb.StreamResponse:
+        """The response to one request message; a refusal is an in-stream Error and the
+        session lives on (the refused request changed nothing)."""
+        servicer = self.servicer
+        servicer.sessions.touch(self.sid)
+        try:
+            request = parse(pb.StreamRequest, raw, "StreamActions")
+            response = self._dispatch(request)
+            servicer.metrics.responses.labels("StreamActions", "OK").inc()
+            return response
+        except RequestError as err:
+            error = err
+        except Exception as err:
+            error = servicer._internal("StreamActions", err)
+        servicer.metrics.responses.labels("StreamActions", error.code.name).inc()
+        index = self.session.frame_index + 1 if self.session else 0
+        return pb.StreamResponse(
+            frame_index=index, error=pb.Error(code=error.code.value[0], message=error.message)
+        )
+
+    def _dispatch(self, request: pb.StreamRequest) -> pb.StreamResponse:
+        if request.HasField("reset"):
+            reset = request.reset
+            new = self.servicer.model(reset.options.model)
+            # Refused at the reset, not at every frame; a refused reset changes nothing.
+            new.check_instruction(reset.instruction)
+            session = Session(new.engine.config.obs_history, new.name)
+            session.reset(reset.instruction, reset.options, reset.start_frame_index)
+            self.handle, self.session = new, session
+            return pb.StreamResponse(frame_index=-1, ack=True)
+        if request.HasField("frame"):
+            if self.handle is None or self.session is None:
+                raise RequestError(
+                    grpc.StatusCode.FAILED_PRECONDITION,
+                    "send a reset before the first frame of a session",
+                )
+            with self.servicer.work.hold():
+                return self._frame(self.handle, self.session, request.frame)
+        raise invalid("empty stream request: set reset or frame")
+
+    def _frame(self, handle: ModelHandle, session: Session, frame: pb.Frame) -> pb.StreamResponse:
         start = time.perf_counter()
-        obs = decode_frame(frame.observations, handle.engine.spec, self.config.max_tensor_elements)
-        steps, rng = session.merged_options(frame.options)
+        engine = handle.engine
+        obs = decode_frame(
+            frame.observations,
+            engine.spec,
+            self.servicer.config.max_tensor_elements,
+            engine.normalizer.observations,
+        )
+        index = session.frame_index + 1
+        steps, rng = session.merged_options(frame.options, index)
         if frame.predict:
             # Validate before the frame joins the history: a refused frame changes nothing.
             handle.check_steps(steps)
-        session.append(obs)
         if not frame.predict:
-            return pb.StreamResponse(frame_index=session.frame_index, ack=True)
-        window = session.window()
-        self._codec(handle.name, start)
-        chunk = handle.predict(window, steps, rng, context, session.instruction)
-        return pb.StreamResponse(frame_index=session.frame_index, chunk=chunk)
+            session.append(obs)
+            return pb.StreamResponse(frame_index=index, ack=True)
+        window = session.window(obs)
+        self.servicer._codec(handle.name, start)
+        chunk = handle.predict(window, steps, rng, self.context, session.instruction)
+        session.append(obs)  # only once answered: a refused frame never joins the history
+        return pb.StreamResponse(frame_index=index, chunk=chunk)
+
+
+class AddressInUse(ConfigError):
+    """The configured address is taken: the server binds exclusively (no SO_REUSEPORT), so
+    a second server never silently shares a port and its traffic with the first."""
 
 
 class PolicyServer:
@@ -317,40 +423,29 @@ class PolicyServer:
             raise ValueError("no models to serve")
         self.config = config = config or ServerConfig()
         self.metrics = Metrics()
+        self.health = health.HealthServicer()
         self.sessions = SessionRegistry(
             config.sessions.max_sessions,
             config.sessions.idle_timeout_s,
             self.metrics.active_sessions.set,
         )
-        self.models = {
-            name: ModelHandle(
-                name,
-                engine,
-                Batcher(
-                    name,
-                    engine,
-                    self.metrics,
-                    config.batching.max_batch_size,
-                    config.batching.max_wait_ms,
-                ),
-            )
-            for name, engine in engines.items()
-        }
+        self.models = {name: self._handle(name, engine) for name, engine in engines.items()}
         default = config.default_model or next(iter(sorted(self.models)))
         if default not in self.models:
             raise ValueError(f"default_model {default!r} is not among {sorted(self.models)}")
         self.servicer = PolicyServicer(self.models, default, config, self.metrics, self.sessions)
+        # No maximum_concurrent_rpcs: grpcio would count calls from their arrival, before
+        # authentication and before their message (calls.py); the servicer limits instead.
         self.server = grpc.server(
             futures.ThreadPoolExecutor(max_workers=config.max_workers, thread_name_prefix="rpc"),
             interceptors=self._interceptors(),
             options=[
                 ("grpc.max_receive_message_length", config.max_message_bytes),
                 ("grpc.max_send_message_length", config.max_message_bytes),
+                ("grpc.so_reuseport", 0),
             ],
-            maximum_concurrent_rpcs=config.max_concurrent_rpcs,
         )
-        pb_grpc.add_PolicyServiceServicer_to_server(self.servicer, self.server)
-        self.health = health.HealthServicer()
+        self.server.add_generic_rpc_handlers((self.servicer.handlers(),))
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection(
             (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server
@@ -358,26 +453,57 @@ class PolicyServer:
         self.port = self._bind(f"{config.host}:{config.port}")
         self.metrics_port: int | None = None
 
+    def _handle(self, name: str, engine: PolicyEngine) -> ModelHandle:
+        def on_health(serving: bool) -> None:
+            # A failed batching worker turns the model NOT_SERVING until it has restarted.
+            status = health_pb2.HealthCheckResponse
+            self.health.set(
+                model_health_name(name), status.SERVING if serving else status.NOT_SERVING
+            )
+            if not serving:
+                self.metrics.worker_restarts.labels(name).inc()
+
+        batching = self.config.batching
+        batcher = Batcher(
+            name,
+            engine,
+            self.metrics,
+            batching.max_batch_size,
+            batching.max_wait_ms,
+            batching.max_queue,
+            on_health,
+        )
+        return ModelHandle(name, engine, batcher)
+
     def _interceptors(self) -> list[grpc.ServerInterceptor]:
         tokens = self.config.tokens()
         if not tokens:
+            if self.config.auth_configured():  # the config validator refuses this first
+                raise ConfigError("authentication is configured but no token was found")
             return []
         refused = self.metrics.responses
         return [TokenAuthInterceptor(tokens, lambda m: refused.labels(m, "UNAUTHENTICATED").inc())]
 
     def _bind(self, address: str) -> int:
         tls = self.config.tls
-        if tls is None:
-            port = self.server.add_insecure_port(address)
-        else:
-            creds = grpc.ssl_server_credentials(
-                [(tls.key.read_bytes(), tls.cert.read_bytes())],
-                root_certificates=tls.client_ca.read_bytes() if tls.client_ca else None,
-                require_client_auth=tls.client_ca is not None,
-            )
-            port = self.server.add_secure_port(address, creds)
+        try:
+            if tls is None:
+                port = self.server.add_insecure_port(address)
+            else:
+                creds = grpc.ssl_server_credentials(
+                    [(tls.key.read_bytes(), tls.cert.read_bytes())],
+                    root_certificates=tls.client_ca.read_bytes() if tls.client_ca else None,
+                    require_client_auth=tls.client_ca is not None,
+                )
+                port = self.server.add_secure_port(address, creds)
+        except RuntimeError:  # grpcio: "Failed to bind to address ..."
+            port = 0
         if port == 0:
-            raise OSError(f"could not bind {address}")
+            self.close()
+            raise AddressInUse(
+                f"cannot bind {address}: address in use (or not an address of this host); "
+                "choose another --port or stop the server that holds it"
+            )
         return port
 
     @property
@@ -390,9 +516,13 @@ class PolicyServer:
         for service in ("", SERVICE_NAME, *map(model_health_name, self.models)):
             self.health.set(service, health_pb2.HealthCheckResponse.NOT_SERVING)
         self.server.start()
-        for name, handle in self.models.items():
-            handle.warm_up()
-            self.health.set(model_health_name(name), health_pb2.HealthCheckResponse.SERVING)
+        try:
+            for name, handle in self.models.items():
+                handle.warm_up()
+                self.health.set(model_health_name(name), health_pb2.HealthCheckResponse.SERVING)
+        except BaseException:
+            self.stop()
+            raise
         self.health.set("", health_pb2.HealthCheckResponse.SERVING)
         self.health.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
         if self.config.metrics_port is not None:
@@ -403,21 +533,25 @@ class PolicyServer:
 
     def drain(self, grace_s: float | None = None) -> bool:
         """NOT_SERVING, refuse new work (UNAVAILABLE), let in-flight requests and open
-        sessions finish within the grace period, then stop. Health checks are answered all
-        along, so a load balancer sees NOT_SERVING. Returns whether everything finished."""
+        sessions finish within the grace period, then cancel whatever is still open and
+        stop: the drain ends within the grace period plus about a second, whatever clients
+        do. Health checks are answered all along, so a load balancer sees NOT_SERVING.
+        Returns whether everything finished."""
         self.servicer.draining.set()
         self.health.enter_graceful_shutdown()  # every service reports NOT_SERVING
         grace = self.config.drain_s if grace_s is None else grace_s
-        start = time.monotonic()
         finished = self.servicer.wait_idle(grace)
-        # Handlers have returned, but gRPC may still be sending their responses: stopping
-        # with a grace lets those RPCs complete (new ones are refused) instead of cancelling.
-        self.server.stop(max(1.0, grace - (time.monotonic() - start))).wait()
+        if not finished:
+            self.sessions.cancel_all()
+            self.servicer.watchdog.cancel_all()
+        # Handlers have returned (or were cancelled), but gRPC may still be sending their
+        # responses: a short grace lets those complete; then every call is cancelled.
+        self.server.stop(0.5).wait(timeout=1.0)
         self.close()
         return finished
 
     def stop(self) -> None:
-        self.server.stop(0).wait()
+        self.server.stop(0).wait(timeout=1.0)
         self.close()
 
     def close(self) -> None:

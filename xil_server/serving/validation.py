@@ -2,11 +2,16 @@
 
 Every refusal is a :class:`RequestError` with a gRPC status code and a message that names the
 key, what was expected and what arrived. Nothing here can raise anything else on bad input.
+
+What a refusal echoes of the client's request is capped (a few keys, truncated names, a
+count), so no request can make its own error message exceed gRPC's metadata limit.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from itertools import islice
+from typing import Protocol
 
 import grpc
 import numpy as np
@@ -15,16 +20,48 @@ from xil import tensors
 from xil.v1 import policy_pb2 as pb
 from xil_server.config import ObservationSpec, PolicySpec
 
+# gRPC carries a status message in a trailer; the client's default metadata limit is 8 KiB.
+MAX_MESSAGE_CHARS = 2000
+MAX_ECHO_CHARS = 64  # of one client string (a key or model name) inside a message
+MAX_ECHO_ITEMS = 3  # client keys named in one message
+# Refused: float observations whose normalized magnitude |x - shift| / scale exceeds this,
+# i.e. values 10^4 training spreads from the training centre. Beyond it float32 activations
+# overflow into NaN actions (a value of 1e21 did); within it a model stays finite.
+MAX_NORMALIZED = 1e4
+
 
 class RequestError(Exception):
     def __init__(self, code: grpc.StatusCode, message: str) -> None:
+        message = truncate(message, MAX_MESSAGE_CHARS)
         super().__init__(message)
         self.code = code
         self.message = message
 
 
+class Bounds(Protocol):
+    """A normalizer's affine map of one key (``normalization.Affine``): shift and scale,
+    shaped like a frame or broadcastable over it (e.g. per channel, (C,))."""
+
+    @property
+    def shift(self) -> np.ndarray: ...
+
+    @property
+    def scale(self) -> np.ndarray: ...
+
+
 def invalid(message: str) -> RequestError:
     return RequestError(grpc.StatusCode.INVALID_ARGUMENT, message)
+
+
+def truncate(text: str, limit: int = MAX_ECHO_CHARS) -> str:
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}... ({len(text)} characters)"
+
+
+def echo(name: str) -> str:
+    """A client-chosen string as a message quotes it: repr'd, at most MAX_ECHO_CHARS."""
+    return repr(truncate(name))
 
 
 def _describe(spec: ObservationSpec, lead: tuple[int, ...] = ()) -> str:
@@ -33,18 +70,39 @@ def _describe(spec: ObservationSpec, lead: tuple[int, ...] = ()) -> str:
 
 def _check_keys(received: Mapping[str, pb.Tensor], spec: PolicySpec) -> None:
     expected = [o.name for o in spec.observations]
-    missing = [k for k in expected if k not in received]
-    extra = sorted(k for k in received if k not in expected)
-    if missing:
-        o = spec.observation(missing[0])
+    takes = f"the policy takes exactly: {', '.join(expected)}"
+    # Unknown keys first, by count: a request with a million keys is refused without
+    # looking at (or quoting) more than a few of them.
+    if len(received) > len(expected) or any(k not in received for k in expected):
+        extra = list(islice((k for k in received if k not in expected), MAX_ECHO_ITEMS + 1))
+        if extra:
+            n_extra = len(received) - sum(k in received for k in expected)
+            shown = ", ".join(map(echo, extra[:MAX_ECHO_ITEMS]))
+            more = f" and {n_extra - MAX_ECHO_ITEMS} more" if n_extra > MAX_ECHO_ITEMS else ""
+            raise invalid(f"{n_extra} unknown observation key(s) {shown}{more}; {takes}")
+        missing = next(k for k in expected if k not in received)
+        o = spec.observation(missing)
         raise invalid(
-            f"observation {missing[0]!r} is missing (expected {_describe(o)}); "
+            f"observation {missing!r} is missing (expected {_describe(o)}); "
             f"the policy needs: {', '.join(expected)}"
         )
-    if extra:
+
+
+def _check_range(name: str, array: np.ndarray, bounds: Bounds | None) -> None:
+    """Refuse finite values the normalizer maps beyond MAX_NORMALIZED (float64: no overflow)."""
+    if bounds is None or array.size == 0:
+        return
+    shift = np.asarray(bounds.shift, np.float64)
+    scale = np.asarray(bounds.scale, np.float64)
+    normalized = np.abs((array.astype(np.float64) - shift) / scale)
+    worst = float(normalized.max())
+    if worst > MAX_NORMALIZED:
+        lo = float((shift - MAX_NORMALIZED * scale).min())
+        hi = float((shift + MAX_NORMALIZED * scale).max())
         raise invalid(
-            f"unknown observation key(s) {', '.join(map(repr, extra))}; "
-            f"the policy takes exactly: {', '.join(expected)}"
+            f"observation {name!r} has a value {worst:.3g} training spreads from the "
+            f"training data, beyond the bound of {MAX_NORMALIZED:g} (shift +- "
+            f"{MAX_NORMALIZED:g} * scale per element; overall [{lo:.4g}, {hi:.4g}])"
         )
 
 
@@ -66,9 +124,14 @@ def _decode(name: str, msg: pb.Tensor, spec: ObservationSpec, max_elements: int)
 
 
 def decode_window(
-    received: Mapping[str, pb.Tensor], spec: PolicySpec, history: int, max_elements: int
+    received: Mapping[str, pb.Tensor],
+    spec: PolicySpec,
+    history: int,
+    max_elements: int,
+    bounds: Mapping[str, Bounds] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Predict: each tensor is (history, *frame) or, with history 1, *frame -> (1, T, *frame)."""
+    """Predict: each tensor is (history, *frame) or, with history 1, *frame -> (1, T, *frame).
+    ``bounds``: the normalizer's maps by key (values beyond MAX_NORMALIZED are refused)."""
     _check_keys(received, spec)
     out = {}
     for o in spec.observations:
@@ -81,12 +144,16 @@ def decode_window(
                 f"observation {o.name!r} has shape {list(array.shape)}, expected "
                 f"{list((history, *o.shape))} (obs_history x frame){alt}, dtype {o.dtype}"
             )
+        _check_range(o.name, array, (bounds or {}).get(o.name))
         out[o.name] = array[None]
     return out
 
 
 def decode_frame(
-    received: Mapping[str, pb.Tensor], spec: PolicySpec, max_elements: int
+    received: Mapping[str, pb.Tensor],
+    spec: PolicySpec,
+    max_elements: int,
+    bounds: Mapping[str, Bounds] | None = None,
 ) -> dict[str, np.ndarray]:
     """StreamActions: each tensor is exactly one frame, *frame."""
     _check_keys(received, spec)
@@ -98,5 +165,6 @@ def decode_frame(
                 f"observation {o.name!r} has shape {list(array.shape)}, expected one frame "
                 f"{list(o.shape)} ({o.dtype})"
             )
+        _check_range(o.name, array, (bounds or {}).get(o.name))
         out[o.name] = array
     return out
