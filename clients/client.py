@@ -3,8 +3,12 @@
 
 Resilience: unary calls carry a default deadline, wait for the channel to be ready (so they
 ride out a server restart within that deadline) and are retried on UNAVAILABLE with
-exponential backoff by gRPC's own retry policy. A :class:`Session` that loses its stream
-reconnects, replays its last ``obs_history`` frames and continues the episode.
+exponential backoff by gRPC's own retry policy. A :class:`Session` waits at most the
+client's timeout for each response of its stream (then the stream is cancelled and the call
+fails with DEADLINE_EXCEEDED; the next call opens a new stream). A session that loses its
+stream reconnects, tells the server where the episode stands (``start_frame_index``),
+replays its last ``obs_history`` frames and continues the episode: a seeded episode draws the
+same noise as if the stream had never broken.
 
 Needs grpcio + numpy only.
 """
@@ -16,7 +20,7 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -216,6 +220,8 @@ class Session:
         self.reconnected = 0
         self._reset = pb.Reset(instruction=instruction, options=_options(steps, seed, client.model))
         self._history: deque[pb.Frame] = deque(maxlen=max(1, client.info.obs_history))
+        self._next_index = 0  # the episode's index of the next frame
+        self._broken = False  # a response did not arrive in time: reopen before the next call
         self._lock = threading.Lock()
         self._open()
 
@@ -227,14 +233,43 @@ class Session:
 
     def _open(self) -> None:
         self._requests: queue.Queue[pb.StreamRequest | None] = queue.Queue()
-        self._responses: Iterator[pb.StreamResponse] = self.client.stub.StreamActions(
+        self._responses: Any = self.client.stub.StreamActions(
             iter(self._requests.get, None), metadata=self.client.metadata, wait_for_ready=True
         )
-        self._send(pb.StreamRequest(reset=self._reset))
+        self._broken = False
+        reset = pb.Reset()
+        reset.CopyFrom(self._reset)
+        reset.start_frame_index = self._next_index - len(self._history)  # replayed next
+        self._send(pb.StreamRequest(reset=reset))
+
+    def _next_response(self) -> pb.StreamResponse:
+        """The stream's next response, within the client's timeout: a stream has no gRPC
+        deadline (it lives as long as the episode), so each wait is bounded here."""
+        timed_out = threading.Event()
+
+        def expire() -> None:
+            timed_out.set()
+            self._responses.cancel()
+
+        timer = threading.Timer(self.client.timeout_s, expire)
+        timer.daemon = True
+        timer.start()
+        try:
+            return next(self._responses)
+        except grpc.RpcError:
+            if timed_out.is_set():
+                self._broken = True
+                raise PolicyError(
+                    grpc.StatusCode.DEADLINE_EXCEEDED,
+                    f"no response on the session's stream within {self.client.timeout_s:g} s",
+                ) from None
+            raise
+        finally:
+            timer.cancel()
 
     def _send(self, request: pb.StreamRequest) -> pb.StreamResponse:
         self._requests.put(request)
-        response = next(self._responses)
+        response = self._next_response()
         if response.HasField("error"):
             code = _CODES.get(response.error.code, grpc.StatusCode.UNKNOWN)
             raise PolicyError(code, response.error.message)
@@ -242,6 +277,8 @@ class Session:
 
     def _exchange(self, request: pb.StreamRequest) -> pb.StreamResponse:
         with self._lock:  # one request, one response: keep them paired
+            if self._broken:
+                self._reconnect()
             for attempt in range(self.reconnects + 1):
                 try:
                     return self._send(request)
@@ -263,6 +300,9 @@ class Session:
                     self._send(pb.StreamRequest(frame=replay))
                 self.reconnected += 1
                 return
+            except PolicyError:
+                self.close()
+                raise
             except grpc.RpcError as err:
                 if err.code() != grpc.StatusCode.UNAVAILABLE or time.monotonic() > deadline:
                     raise _error(err) from None
@@ -276,6 +316,7 @@ class Session:
             instruction=instruction, options=_options(steps, seed, self.client.model)
         )
         self._history.clear()
+        self._next_index = 0
         self._exchange(pb.StreamRequest(reset=self._reset))
 
     def step(
@@ -287,6 +328,7 @@ class Session:
             msg.options.denoising_steps = steps
         response = self._exchange(pb.StreamRequest(frame=msg))
         self._history.append(msg)
+        self._next_index = response.frame_index + 1
         return _chunk(response.chunk) if response.HasField("chunk") else None
 
     def close(self) -> None:

@@ -47,18 +47,18 @@ def decode(msg: pb.Tensor, name: str = "tensor", max_elements: int = 1 << 26) ->
         raise TensorError(f"{name}: rank {len(shape)} exceeds the maximum of {MAX_RANK}")
     if any(d < 0 for d in shape):
         raise TensorError(f"{name}: negative dimension in shape {list(shape)}")
-    # Each dimension on its own too: a zero elsewhere makes the product small, but numpy
-    # cannot even describe a shape like [0, 2**62, 2**62].
-    if any(d > max_elements for d in shape):
-        raise TensorTooLarge(
-            f"{name}: dimension {max(shape)} of shape {list(shape)} alone would exceed the "
-            f"limit of {max_elements} elements"
-        )
     count = 1
     for d in shape:
         count *= d
     if count > max_elements:
         raise TensorTooLarge(f"{name}: {count} elements exceed the limit of {max_elements}")
+    # Each dimension on its own too: a zero elsewhere makes the product small, but numpy
+    # cannot even describe a shape like [0, 2**62, 2**62].
+    if any(d > max_elements for d in shape):
+        raise TensorError(
+            f"{name}: shape {list(shape)} has a dimension beyond the limit of {max_elements} "
+            "(no tensor of that shape can be represented)"
+        )
     expected = count * dtype.itemsize
     if len(msg.data) != expected:
         raise TensorError(

@@ -150,7 +150,20 @@ def load_tensors(file: Path) -> dict[str, np.ndarray]:
                 f"{file}: tensor {name!r} has dtype {array.dtype.name}; expected float16, "
                 "float32, float64, an integer or bool dtype"
             )
+    check_finite(file, tensors)
     return tensors
+
+
+def check_finite(file: Path, tensors: dict[str, np.ndarray]) -> None:
+    """Weights and statistics must be finite: a NaN weight (e.g. a data region of 0xFF
+    bytes) would load and serve NaN actions. The error names the file and the tensor."""
+    for name, array in tensors.items():
+        if array.dtype.kind == "f" and not np.isfinite(array).all():
+            bad = int(array.size - np.isfinite(array).sum())
+            raise CheckpointError(
+                f"{file}: tensor {name!r} has {bad} non-finite values (NaN or infinite) of "
+                f"{array.size}: the file is corrupt or the training diverged"
+            )
 
 
 def load_normalizer(path: Path, spec: PolicySpec) -> Normalizer:

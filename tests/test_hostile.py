@@ -1,0 +1,552 @@
+"""Hostile clients and faults against the real server on loopback: each test reproduces one
+kind of traffic (or fault) that used to lock clients out, leak, hang or answer wrongly with
+OK, and checks the server's answer to it. Raw channels speak to the methods directly, so a
+test can send what the project's client never would (no message, garbage bytes)."""
+
+from __future__ import annotations
+
+import gc
+import logging
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import grpc
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from clients.client import PolicyClient, PolicyError
+from tests.conftest import ROOT, SPEC, observation, tiny_config, write_model
+from xil import tensors
+from xil.v1 import policy_pb2 as pb
+from xil.v1 import policy_pb2_grpc as pb_grpc
+from xil_server.checkpoint import WEIGHTS_FILE, CheckpointError, load_checkpoint
+from xil_server.runtime.engine import PolicyEngine, load_engine
+from xil_server.serving.config import ConfigError, ServerConfig, load_server_config
+from xil_server.serving.process import spawn_server
+from xil_server.serving.service import PolicyServer
+
+TOKEN = "hostile-test-token"
+AUTH = (("authorization", f"Bearer {TOKEN}"),)
+PREDICT = "/xil.v1.PolicyService/Predict"
+STREAM = "/xil.v1.PolicyService/StreamActions"
+FIRST_MESSAGE_S = 1.0
+SLOW_STEPS = 1000  # a few tenths of a second of denoising for the tiny model
+
+
+def good_window() -> dict[str, pb.Tensor]:
+    return tensors.encode_map(observation(SPEC, (2,)))
+
+
+def good_request(**options: Any) -> pb.PredictRequest:
+    return pb.PredictRequest(observations=good_window(), options=pb.RequestOptions(**options))
+
+
+def health_ok(target: str) -> bool:
+    stub = health_pb2_grpc.HealthStub(grpc.insecure_channel(target))
+    reply = stub.Check(health_pb2.HealthCheckRequest(service=""), timeout=5)
+    return bool(reply.status == health_pb2.HealthCheckResponse.SERVING)
+
+
+def wait_for(predicate: Any, timeout_s: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, "condition not reached in time"
+        time.sleep(0.05)
+
+
+class Stalled:
+    """A call that sends its headers and then nothing (until ``close``)."""
+
+    def __init__(self, channel: grpc.Channel, method: str, metadata: Any = ()) -> None:
+        self.requests: queue.Queue[bytes | None] = queue.Queue()
+        self.call = channel.stream_stream(method)(
+            iter(self.requests.get, None), metadata=metadata, timeout=30
+        )
+
+    def outcome(self) -> grpc.StatusCode:
+        try:
+            list(self.call)
+        except grpc.RpcError as err:
+            return err.code()  # type: ignore[no-any-return]
+        return grpc.StatusCode.OK
+
+    def close(self) -> None:
+        self.requests.put(None)
+        self.call.cancel()
+
+
+@pytest.fixture(scope="module")
+def hostile(tiny_engine: PolicyEngine) -> Iterator[PolicyServer]:
+    config = ServerConfig(
+        port=0,
+        auth_tokens=(TOKEN,),
+        max_workers=40,
+        max_concurrent_rpcs=8,
+        first_message_s=FIRST_MESSAGE_S,
+        sessions={"max_sessions": 8, "idle_timeout_s": 30},
+    )
+    server = PolicyServer({"tiny": tiny_engine}, config).start()
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def stub(hostile: PolicyServer) -> pb_grpc.PolicyServiceStub:
+    return pb_grpc.PolicyServiceStub(grpc.insecure_channel(hostile.target))
+
+
+# --------------------------------------------------------------------------- 1. stalled calls
+
+
+@pytest.mark.parametrize("metadata", [AUTH, ()], ids=["authenticated", "no token"])
+def test_stalled_calls_hold_no_slot_and_are_dropped(
+    hostile: PolicyServer, stub: pb_grpc.PolicyServiceStub, metadata: Any
+) -> None:
+    channel = grpc.insecure_channel(hostile.target)
+    # More than the 8 work slots (so they must not take one before their message), fewer
+    # than the server's 30 threads for PolicyService calls.
+    stalled = [Stalled(channel, PREDICT, metadata) for _ in range(24)]
+    try:
+        time.sleep(0.3)  # all of them have arrived
+        assert health_ok(hostile.target)
+        reply = stub.Predict(good_request(), timeout=10, metadata=AUTH)
+        assert tensors.decode(reply.chunk.actions).shape == (4, 7)
+        # Dropped within the bound (authenticated) or refused at once (no token).
+        start = time.monotonic()
+        codes = {s.outcome() for s in stalled}
+        assert time.monotonic() - start < FIRST_MESSAGE_S + 5
+        expected = grpc.StatusCode.CANCELLED if metadata else grpc.StatusCode.UNAUTHENTICATED
+        assert codes == {expected}
+    finally:
+        for s in stalled:
+            s.close()
+
+
+# --------------------------------------------------------------------------- 2. empty token file
+
+
+def test_blank_token_file_refuses_to_start(tmp_path: Path) -> None:
+    blank = tmp_path / "tokens.txt"
+    blank.write_text("\n   \n\n")
+    with pytest.raises(ConfigError) as info:
+        load_server_config(None, {"auth_token_file": str(blank)})
+    assert str(blank) in str(info.value) and "no token" in str(info.value)
+
+
+# --------------------------------------------------------------------------- 3. exclusive bind
+
+
+def test_second_server_on_a_used_port_fails(hostile: PolicyServer, tiny_model: Path) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "xil_cli", "serve", "--model", str(tiny_model),
+         "--port", str(hostile.port)],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "address in use" in out.stderr and "Traceback" not in out.stderr
+
+
+# --------------------------------------------------------------------------- 4. aborted streams
+
+
+def garbage_streams(target: str, count: int, cancel: bool) -> list[Any]:
+    """Streams whose first message is not a StreamRequest; closed (or cancelled) after it."""
+    channel = grpc.insecure_channel(target)
+    calls = []
+    for _ in range(count):
+        requests: queue.Queue[bytes | None] = queue.Queue()
+        requests.put(b"\xff\xff\xff\xff garbage")
+        if not cancel:
+            requests.put(None)
+        calls.append(
+            (channel.stream_stream(STREAM)(iter(requests.get, None), metadata=AUTH), requests)
+        )
+    for call, _requests in calls:
+        if cancel:
+            time.sleep(0.005)
+            call.cancel()
+        else:
+            for _ in call:  # drain: the in-stream error, then the end
+                pass
+    return calls
+
+
+def test_aborted_streams_leak_no_session(hostile: PolicyServer) -> None:
+    garbage_streams(hostile.target, 50, cancel=True)
+    garbage_streams(hostile.target, 50, cancel=False)
+    wait_for(lambda: len(hostile.sessions) == 0)
+    # The limit (8) is free: real sessions open.
+    with PolicyClient(hostile.target, token=TOKEN) as client:
+        sessions = [client.session() for _ in range(8)]
+        assert sessions[0].step(observation(SPEC)) is not None
+        for s in sessions:
+            s.close()
+
+
+def test_garbage_frame_is_an_in_stream_error(hostile: PolicyServer) -> None:
+    channel = grpc.insecure_channel(hostile.target)
+    frame = pb.StreamRequest(
+        frame=pb.Frame(observations=tensors.encode_map(observation(SPEC)), predict=True)
+    )
+    messages = [
+        b"\xff\xff\xff",
+        pb.StreamRequest(reset=pb.Reset()).SerializeToString(),
+        b"\x0a\xff",
+        frame.SerializeToString(),
+    ]
+    replies = [pb.StreamResponse.FromString(r) for r in channel.stream_stream(STREAM)(iter(messages), metadata=AUTH, timeout=10)]  # fmt: skip
+    kinds = [r.WhichOneof("result") for r in replies]
+    assert kinds == ["error", "ack", "error", "chunk"]
+    assert replies[0].error.code == grpc.StatusCode.INVALID_ARGUMENT.value[0]
+    assert "not a valid xil.v1.StreamRequest" in replies[0].error.message
+
+
+def test_no_call_state_is_retained(hostile: PolicyServer) -> None:
+    """What aborted, refused and stalled calls leave behind: nothing once they are gone."""
+    garbage_streams(hostile.target, 30, cancel=True)
+    channel = grpc.insecure_channel(hostile.target)
+    stalled = [Stalled(channel, PREDICT, AUTH) for _ in range(10)]
+    time.sleep(0.2)
+    for s in stalled:
+        s.close()
+    wait_for(lambda: len(hostile.sessions) == 0 and len(hostile.servicer.threads) == 0)
+    gc.collect()
+    contexts = [o for o in gc.get_objects() if type(o).__name__ == "_Context"]
+    live = [c for c in contexts if c.is_active()]
+    assert not live, f"{len(live)} call contexts of finished calls are still referenced"
+
+
+# --------------------------------------------------------------------------- 5. drain
+
+
+def test_sigterm_ends_within_drain_s_whatever_is_open(tiny_model: Path) -> None:
+    drain_s = 2.0
+    proc, target = spawn_server(
+        ["--model", str(tiny_model), "--port", "0", "--drain-s", str(drain_s)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        garbage_streams(target, 30, cancel=True)  # what used to leak
+        channel = grpc.insecure_channel(target)
+        stalled = [Stalled(channel, STREAM) for _ in range(5)]
+        client = PolicyClient(target)
+        open_sessions = [client.session() for _ in range(3)]  # open, idle
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=drain_s + 20) == 0
+        took = time.monotonic() - sent
+        assert took < drain_s + 5, f"exit {took:.1f} s after SIGTERM"
+        del stalled, open_sessions
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+# --------------------------------------------------------------------------- 7. non-finite
+
+
+@pytest.mark.parametrize("value", [1e21, 1e30, 3e38])
+def test_finite_inputs_beyond_normalization_are_refused(
+    stub: pb_grpc.PolicyServiceStub, value: float
+) -> None:
+    obs = {**good_window(), "eef_pos": tensors.encode(np.full((2, 3), value, np.float32))}
+    with pytest.raises(grpc.RpcError) as info:
+        stub.Predict(pb.PredictRequest(observations=obs), timeout=10, metadata=AUTH)
+    assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "'eef_pos'" in info.value.details() and "bound" in info.value.details()
+
+
+def test_non_finite_actions_are_never_returned(tiny_model: Path) -> None:
+    # A fault no real input reaches any more (inputs are bounded): a runtime that starts
+    # returning NaN. Injected by wrapping the real runtime's denoise.
+    engine = load_engine(tiny_model)
+    server = PolicyServer({"tiny": engine}, ServerConfig(port=0)).start()
+    real = engine.runtime.denoise
+    try:
+        engine.runtime.denoise = lambda c, x, level: real(c, x, level) * np.nan  # type: ignore[method-assign]
+        with PolicyClient(server.target) as client:
+            with pytest.raises(PolicyError) as info:
+                client.predict(observation(SPEC, (2,)))
+            assert info.value.code == grpc.StatusCode.INTERNAL
+            assert "'tiny'" in info.value.message and "non-finite" in info.value.message
+            assert server.metrics.nonfinite.labels("tiny")._value.get() == 1  # type: ignore[attr-defined]
+            engine.runtime.denoise = real  # type: ignore[method-assign]
+            assert client.predict(observation(SPEC, (2,))).actions.shape == (4, 7)
+    finally:
+        server.stop()
+
+
+# --------------------------------------------------------------------------- 8. NaN weights
+
+
+def test_nan_weights_are_refused_at_load(tmp_path: Path) -> None:
+    model = write_model(tmp_path / "nan", tiny_config())
+    file = model / WEIGHTS_FILE
+    raw = bytearray(file.read_bytes())
+    header = 8 + int.from_bytes(raw[:8], "little")
+    raw[header:] = b"\xff" * (len(raw) - header)  # every float is NaN
+    file.write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint(model)
+    assert str(file) in str(info.value) and "non-finite" in str(info.value)
+    assert "tensor '" in str(info.value)
+
+
+# --------------------------------------------------------------------------- 9. impossible shapes
+
+
+IMPOSSIBLE = pb.Tensor(dtype="float32", shape=[0, 1 << 62, 1 << 62])
+
+
+def test_impossible_shape_is_invalid_argument(
+    hostile: PolicyServer, stub: pb_grpc.PolicyServiceStub
+) -> None:
+    obs = {**good_window(), "eef_pos": IMPOSSIBLE}
+    with pytest.raises(grpc.RpcError) as info:
+        stub.Predict(pb.PredictRequest(observations=obs), timeout=10, metadata=AUTH)
+    assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "'eef_pos'" in info.value.details()
+    frame = tensors.encode_map(observation(SPEC))
+    requests = [
+        pb.StreamRequest(reset=pb.Reset()),
+        pb.StreamRequest(frame=pb.Frame(observations={**frame, "eef_pos": IMPOSSIBLE}, predict=True)),
+        pb.StreamRequest(frame=pb.Frame(observations=frame, predict=True)),
+    ]  # fmt: skip
+    replies = list(stub.StreamActions(iter(requests), timeout=10, metadata=AUTH))
+    assert [r.WhichOneof("result") for r in replies] == ["ack", "error", "chunk"]
+    assert replies[1].error.code == grpc.StatusCode.INVALID_ARGUMENT.value[0]
+
+
+# --------------------------------------------------------------------------- 10. echoes, log flood
+
+
+def test_refusals_echo_capped_client_strings(stub: pb_grpc.PolicyServiceStub) -> None:
+    long_key = {**good_window(), "k" * 20_000: tensors.encode(np.zeros(1, np.float32))}
+    many_keys = {**good_window(), **{f"key{i}": pb.Tensor() for i in range(100_000)}}
+    for obs, fragment in ((long_key, "1 unknown"), (many_keys, "100000 unknown")):
+        with pytest.raises(grpc.RpcError) as info:
+            stub.Predict(pb.PredictRequest(observations=obs), timeout=30, metadata=AUTH)
+        assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT, info.value.details()
+        assert fragment in info.value.details() and len(info.value.details()) < 2100
+    with pytest.raises(grpc.RpcError) as info:
+        stub.Predict(good_request(model="m" * 10_000), timeout=10, metadata=AUTH)
+    assert info.value.code() == grpc.StatusCode.NOT_FOUND
+    assert len(info.value.details()) < 2100
+
+
+def test_undecodable_messages_are_invalid_argument_without_a_log_flood(
+    hostile: PolicyServer, caplog: pytest.LogCaptureFixture
+) -> None:
+    raw = grpc.insecure_channel(hostile.target).unary_unary(PREDICT)
+    with caplog.at_level(logging.WARNING):
+        for _ in range(40):
+            with pytest.raises(grpc.RpcError) as info:
+                raw(b"\xff\xff\xff\xff not a protobuf", timeout=10, metadata=AUTH)
+            assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert "not a valid xil.v1.PredictRequest" in info.value.details()
+    lines = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(lines) <= 2, [r.getMessage() for r in lines]
+    assert not any(r.exc_info for r in lines)
+
+
+# --------------------------------------------------------------------------- 11. frame model
+
+
+def test_frame_naming_another_model_is_refused(stub: pb_grpc.PolicyServiceStub) -> None:
+    frame = tensors.encode_map(observation(SPEC))
+    other = pb.RequestOptions(model="../../etc/passwd")
+    requests = [
+        pb.StreamRequest(reset=pb.Reset()),
+        pb.StreamRequest(frame=pb.Frame(observations=frame, predict=True, options=other)),
+        pb.StreamRequest(frame=pb.Frame(observations=frame, predict=True, options=pb.RequestOptions(model="tiny"))),
+    ]  # fmt: skip
+    replies = list(stub.StreamActions(iter(requests), timeout=10, metadata=AUTH))
+    assert [r.WhichOneof("result") for r in replies] == ["ack", "error", "chunk"]
+    assert replies[1].error.code == grpc.StatusCode.INVALID_ARGUMENT.value[0]
+    assert "'tiny'" in replies[1].error.message
+
+
+# --------------------------------------------------------------------------- 12. the batcher
+
+
+@pytest.fixture(scope="module")
+def slow_engine(tmp_path_factory: pytest.TempPathFactory) -> PolicyEngine:
+    cfg = tiny_config(head={"type": "beso", "max_steps": SLOW_STEPS})
+    return load_engine(write_model(tmp_path_factory.mktemp("slow") / "slow", cfg), threads=1)
+
+
+def slow_server(engine: PolicyEngine, **batching: Any) -> PolicyServer:
+    config = ServerConfig(port=0, batching={"max_batch_size": 1, **batching})
+    return PolicyServer({"slow": engine}, config).start()
+
+
+def batches_run(server: PolicyServer) -> float:
+    return float(server.metrics.batch_size.labels("slow")._sum.get())  # type: ignore[attr-defined]
+
+
+def test_queue_is_bounded_and_cancelled_work_is_not_run(slow_engine: PolicyEngine) -> None:
+    server = slow_server(slow_engine, max_queue=2)
+    try:
+        stub = pb_grpc.PolicyServiceStub(grpc.insecure_channel(server.target))
+        running = stub.Predict.future(good_request(denoising_steps=SLOW_STEPS), timeout=60)
+        wait_for(lambda: batches_run(server) == 1 and len(server.models["slow"].batcher) == 0)
+        wait_for(lambda: len(server.servicer.work) == 1)
+        queued = [
+            stub.Predict.future(good_request(denoising_steps=1), timeout=60) for _ in range(2)
+        ]
+        wait_for(lambda: len(server.models["slow"].batcher) == 2)
+        with pytest.raises(grpc.RpcError) as info:
+            stub.Predict(good_request(denoising_steps=1), timeout=10)
+        assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "queued" in info.value.details()
+        queued[0].cancel()  # the client gives up: its queued job must not run
+        running.result()
+        queued[1].result()
+        wait_for(lambda: len(server.models["slow"].batcher) == 0)
+        assert batches_run(server) == 3  # warm-up, the slow request, the one not cancelled
+    finally:
+        server.stop()
+
+
+def test_a_crashed_worker_restarts_and_health_says_so(tiny_model: Path) -> None:
+    engine = load_engine(tiny_model)
+    server = PolicyServer({"tiny": engine}, ServerConfig(port=0)).start()
+    latency = server.metrics.latency
+    real_labels = latency.labels
+    crashes = [1]
+
+    def faulty(*names: str) -> Any:  # a fault outside the model call: the queue metric
+        if names[-1] == "queue" and crashes:
+            crashes.pop()
+            raise RuntimeError("injected fault in the batching worker")
+        return real_labels(*names)
+
+    try:
+        latency.labels = faulty  # type: ignore[method-assign]
+        with PolicyClient(server.target, timeout_s=10) as client:
+            with pytest.raises(PolicyError) as info:
+                client.predict(observation(SPEC, (2,)))
+            assert info.value.code == grpc.StatusCode.INTERNAL
+            assert "batching worker failed" in info.value.message
+            # Restarted: the next request is answered, and the model is SERVING again.
+            assert client.predict(observation(SPEC, (2,))).actions.shape == (4, 7)
+        assert server.models["tiny"].batcher.restarts == 1
+        assert server.metrics.worker_restarts.labels("tiny")._value.get() == 1  # type: ignore[attr-defined]
+        stub = health_pb2_grpc.HealthStub(grpc.insecure_channel(server.target))
+        reply = stub.Check(
+            health_pb2.HealthCheckRequest(service="xil.v1.PolicyService/tiny"), timeout=5
+        )
+        assert reply.status == health_pb2.HealthCheckResponse.SERVING
+    finally:
+        latency.labels = real_labels  # type: ignore[method-assign]
+        server.stop()
+
+
+BAD_HINGE = 1234.5  # a row the injected fault refuses
+
+
+def test_one_bad_row_fails_alone(tiny_model: Path) -> None:
+    engine = load_engine(tiny_model)
+    real = engine.predict
+    sizes: list[int] = []
+
+    def picky(obs: Any, *args: Any, **kwargs: Any) -> Any:  # fails any batch holding the row
+        sizes.append(len(obs["hinge"]))
+        if (obs["hinge"] == BAD_HINGE).any():
+            raise ValueError("injected: this row cannot be run")
+        return real(obs, *args, **kwargs)
+
+    config = ServerConfig(port=0, batching={"max_batch_size": 8, "max_wait_ms": 300})
+    server = PolicyServer({"tiny": engine}, config).start()
+    try:
+        engine.predict = picky  # type: ignore[method-assign]
+        bad = observation(SPEC, (2,))
+        bad["hinge"] = np.full(2, BAD_HINGE, np.float32)
+        results: dict[int, Any] = {}
+        with PolicyClient(server.target, timeout_s=30) as client:
+
+            def call(i: int) -> None:
+                try:
+                    results[i] = client.predict(bad if i == 0 else observation(SPEC, (2,)), seed=i)
+                except PolicyError as err:
+                    results[i] = err
+
+            threads = [threading.Thread(target=call, args=(i,)) for i in range(4)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+        assert isinstance(results[0], PolicyError) and results[0].code == grpc.StatusCode.INTERNAL
+        assert "injected" in results[0].message
+        assert all(not isinstance(results[i], PolicyError) for i in (1, 2, 3)), results
+        assert max(sizes) > 1  # the bad row was batched with good ones
+    finally:
+        engine.predict = real  # type: ignore[method-assign]
+        server.stop()
+
+
+def test_close_fails_pending_work(slow_engine: PolicyEngine) -> None:
+    server = slow_server(slow_engine)
+    stub = pb_grpc.PolicyServiceStub(grpc.insecure_channel(server.target))
+    running = stub.Predict.future(good_request(denoising_steps=SLOW_STEPS), timeout=60)
+    wait_for(lambda: len(server.servicer.work) == 1)
+    pending = stub.Predict.future(good_request(denoising_steps=SLOW_STEPS), timeout=60)
+    wait_for(lambda: len(server.models["slow"].batcher) == 1)
+    server.models["slow"].batcher.close()
+    with pytest.raises(grpc.RpcError) as info:
+        pending.result(timeout=5)  # failed at once, not run
+    assert info.value.code() == grpc.StatusCode.UNAVAILABLE
+    running.result(timeout=60)
+    server.stop()
+
+
+def test_short_requests_do_not_wait_behind_every_long_one(slow_engine: PolicyEngine) -> None:
+    server = slow_server(slow_engine)  # one request per batch
+    done: list[str] = []
+    try:
+        stub = pb_grpc.PolicyServiceStub(grpc.insecure_channel(server.target))
+
+        def call(name: str, steps: int) -> Any:
+            future = stub.Predict.future(good_request(denoising_steps=steps), timeout=60)
+            future.add_done_callback(lambda _: done.append(name))
+            return future
+
+        calls = [call("long0", SLOW_STEPS)]
+        wait_for(lambda: len(server.servicer.work) == 1)
+        calls += [call(f"long{i}", SLOW_STEPS) for i in (1, 2, 3)]
+        wait_for(lambda: len(server.models["slow"].batcher) == 3)
+        calls.append(call("short", 1))
+        for c in calls:
+            c.result()
+        # Step counts take turns: the short request waits for one queued long batch at most.
+        assert done.index("short") <= 2, done
+    finally:
+        server.stop()
+
+
+# --------------------------------------------------------------------------- 15. stream deadline
+
+
+def test_a_session_step_waits_at_most_the_client_timeout(slow_engine: PolicyEngine) -> None:
+    server = slow_server(slow_engine)
+    try:
+        with PolicyClient(server.target, timeout_s=0.3) as client:
+            _ = client.info
+            session = client.session()
+            start = time.monotonic()
+            with pytest.raises(PolicyError) as info:
+                session.step(observation(SPEC), steps=SLOW_STEPS)
+            assert info.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
+            assert time.monotonic() - start < 5
+            client.timeout_s = 30
+            assert session.step(observation(SPEC), steps=1) is not None  # a new stream
+    finally:
+        server.stop()
