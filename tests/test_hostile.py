@@ -20,6 +20,7 @@ from typing import Any
 import grpc
 import numpy as np
 import pytest
+import torch
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from clients.client import PolicyClient, PolicyError
@@ -28,9 +29,11 @@ from xil import tensors
 from xil.v1 import policy_pb2 as pb
 from xil.v1 import policy_pb2_grpc as pb_grpc
 from xil_server.checkpoint import WEIGHTS_FILE, CheckpointError, load_checkpoint
-from xil_server.runtime.engine import PolicyEngine, load_engine
+from xil_server.runtime.engine import PolicyEngine, example_observations, load_engine
+from xil_server.serving.batcher import BATCHED_ATOL
 from xil_server.serving.config import ConfigError, ServerConfig, load_server_config
 from xil_server.serving.process import spawn_server
+from xil_server.serving.server import SHIPPED_MODEL
 from xil_server.serving.service import PolicyServer
 
 TOKEN = "hostile-test-token"
@@ -244,6 +247,7 @@ def test_sigterm_ends_within_drain_s_whatever_is_open(tiny_model: Path) -> None:
         assert proc.wait(timeout=drain_s + 20) == 0
         took = time.monotonic() - sent
         assert took < drain_s + 5, f"exit {took:.1f} s after SIGTERM"
+        print(f"exit {took:.2f} s after SIGTERM with drain_s {drain_s}")
         del stalled, open_sessions
     finally:
         proc.kill()
@@ -330,8 +334,8 @@ def test_impossible_shape_is_invalid_argument(
 
 def test_refusals_echo_capped_client_strings(stub: pb_grpc.PolicyServiceStub) -> None:
     long_key = {**good_window(), "k" * 20_000: tensors.encode(np.zeros(1, np.float32))}
-    many_keys = {**good_window(), **{f"key{i}": pb.Tensor() for i in range(100_000)}}
-    for obs, fragment in ((long_key, "1 unknown"), (many_keys, "100000 unknown")):
+    many_keys = {**good_window(), **{f"key{i}": pb.Tensor() for i in range(40_000)}}
+    for obs, fragment in ((long_key, "1 unknown"), (many_keys, "40000 unknown")):
         with pytest.raises(grpc.RpcError) as info:
             stub.Predict(pb.PredictRequest(observations=obs), timeout=30, metadata=AUTH)
         assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT, info.value.details()
@@ -355,6 +359,19 @@ def test_undecodable_messages_are_invalid_argument_without_a_log_flood(
     lines = [r for r in caplog.records if r.levelno >= logging.WARNING]
     assert len(lines) <= 2, [r.getMessage() for r in lines]
     assert not any(r.exc_info for r in lines)
+
+
+# --------------------------------------------------------------------------- 13. huge maps
+
+
+def test_a_million_map_entries_are_refused_before_parsing(hostile: PolicyServer) -> None:
+    entry = pb.PredictRequest(observations={"k": pb.Tensor()}).SerializeToString()
+    raw = good_request().SerializeToString() + entry * 1_000_000  # 6 MB, a million entries
+    channel = grpc.insecure_channel(hostile.target)
+    with pytest.raises(grpc.RpcError) as info:
+        channel.unary_unary(PREDICT)(raw, timeout=30, metadata=AUTH)
+    assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert f"{len(raw)} bytes is larger than any served model takes" in info.value.details()
 
 
 # --------------------------------------------------------------------------- 11. frame model
@@ -550,3 +567,42 @@ def test_a_session_step_waits_at_most_the_client_timeout(slow_engine: PolicyEngi
             assert session.step(observation(SPEC), steps=1) is not None  # a new stream
     finally:
         server.stop()
+
+
+# --------------------------------------------------------------------------- 14. batching bound
+
+
+@pytest.mark.parametrize("which", ["tiny", "shipped"])
+def test_batched_actions_stay_within_the_documented_bound(
+    which: str, tiny_engine: PolicyEngine
+) -> None:
+    engine = tiny_engine if which == "tiny" else load_engine(SHIPPED_MODEL, threads=1)
+    bound = BATCHED_ATOL * engine.normalizer.actions.scale  # (Da,)
+    for batch in (2, 16):
+        obs = example_observations(engine.meta, engine.normalizer, batch, seed=batch)
+        together = engine.predict(obs, None, [np.random.default_rng(i) for i in range(batch)])
+        for i in range(batch):
+            row = {k: v[i : i + 1] for k, v in obs.items()}
+            alone = engine.predict(row, None, [np.random.default_rng(i)]).actions[0]
+            assert (np.abs(alone - together.actions[i]) <= bound).all()
+            again = engine.predict(row, None, [np.random.default_rng(i)]).actions[0]
+            np.testing.assert_array_equal(alone, again)  # alone: bit-identical
+    documented = (ROOT / "docs" / "operations.md").read_text()
+    assert f"{BATCHED_ATOL:g}" in documented
+
+
+# --------------------------------------------------------------------------- 15. threads
+
+
+def test_torch_threads_are_process_wide_and_a_change_says_so(
+    tiny_model: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    first = load_engine(tiny_model, threads=1)
+    try:
+        with caplog.at_level(logging.WARNING, logger="xil.serve"):
+            load_engine(tiny_model, threads=2)
+        assert torch.get_num_threads() == 2  # the first model's threads changed too
+        assert any("process-wide" in r.getMessage() for r in caplog.records)
+    finally:
+        torch.set_num_threads(1)
+    assert first.runtime.name == "torch"

@@ -402,9 +402,14 @@ def test_session_survives_a_server_restart(tiny_model: Path, tmp_path: Path) -> 
             proc.wait()
             proc, _ = start(["--model", str(tiny_model), "--port", port])
             chunk = session.step(frames[2])  # reconnects, replays frames[1], continues
-            assert chunk is not None and chunk.actions.shape == (4, 7)
             assert session.reconnected == 1
-            assert session.step(frames[3]) is not None  # and goes on as usual
+            after = session.step(frames[3])  # and goes on as usual
+            # The same episode as one that never broke: same history, same noise stream.
+            unbroken = client.session(seed=3)
+            want = [unbroken.step(f) for f in frames]
+            assert chunk is not None and after is not None
+            np.testing.assert_array_equal(chunk.actions, want[2].actions)  # type: ignore[union-attr]
+            np.testing.assert_array_equal(after.actions, want[3].actions)  # type: ignore[union-attr]
     finally:
         proc.kill()
         proc.wait()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
 
 import numpy as np
@@ -9,6 +10,27 @@ import torch
 
 from xil_server.checkpoint import WEIGHTS_FILE, Checkpoint, CheckpointError
 from xil_server.policy import Policy
+
+log = logging.getLogger("xil.serve")
+
+
+def set_threads(threads: int | None, source: str) -> None:
+    """torch's intra-op threads are one process-wide pool (``torch.set_num_threads``): every
+    torch model in the process shares the last value set, whatever it was loaded with. So a
+    load that changes the count says so, naming the model, instead of silently changing the
+    threads of the models already loaded. (ONNX sessions have their own count per model.)"""
+    if threads is None:
+        return
+    current = torch.get_num_threads()
+    if current != threads and _loaded[0]:
+        log.warning(
+            "%s: torch threads are process-wide: %d -> %d for every torch model in this process",
+            source, current, threads,
+        )  # fmt: skip
+    torch.set_num_threads(threads)
+
+
+_loaded = [False]  # whether a torch model was loaded in this process
 
 
 def to_tensor(array: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -49,10 +71,10 @@ class TorchRuntime:
     def from_checkpoint(
         cls, ckpt: Checkpoint, device: str = "cpu", threads: int | None = None
     ) -> TorchRuntime:
-        if threads is not None:  # process-wide in torch
-            torch.set_num_threads(threads)
+        set_threads(threads, str(ckpt.path))
         policy = Policy(ckpt.config, ckpt.spec, pretrained=False)  # the checkpoint has them
         load_weights(policy, ckpt.weights, f"{ckpt.path}/{WEIGHTS_FILE}")
+        _loaded[0] = True
         return cls(policy, device)
 
     @torch.inference_mode()

@@ -12,7 +12,7 @@ Guarantees (docs/operations.md):
 * the queue is bounded (``max_queue`` requests; beyond: RESOURCE_EXHAUSTED);
 * a request whose deadline passed or whose client cancelled is not run;
 * each request keeps its own noise generator: a seeded request draws the same noise alone or
-  batched (its actions agree to float32 rounding, see the operations page);
+  batched, and its actions agree within ``BATCHED_ATOL`` x the action scale;
 * a batch that fails is retried row by row, so one bad request fails alone;
 * a row whose actions are not finite is refused (INTERNAL naming the model) and counted;
 * the worker is supervised: an error outside a batch is logged, the model's health turns
@@ -40,6 +40,11 @@ from xil_server.serving.validation import RequestError
 
 log = logging.getLogger("xil.serve")
 RESTART_DELAY_S = 0.1
+# How far a seeded request's actions may move when it is batched with others, per element,
+# in units of the action normalizer's scale: matrix kernels sum in a batch-size-dependent
+# order, so batched rows differ from the row alone by float32 rounding (bit-identity would
+# mean running every row alone). Alone, a seed gives bit-identical actions run to run.
+BATCHED_ATOL = 1e-4
 
 
 @dataclass

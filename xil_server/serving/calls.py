@@ -150,11 +150,20 @@ def first_message(
     )
 
 
-def parse(message_type: Any, raw: bytes | None, method: str) -> Any:
-    """``message_type.FromString(raw)``, or INVALID_ARGUMENT naming the method."""
+def parse(message_type: Any, raw: bytes | None, method: str, limit: int) -> Any:
+    """``message_type.FromString(raw)``, or INVALID_ARGUMENT naming the method. A message
+    over ``limit`` bytes (more than any served model takes) is refused before it is parsed:
+    parsing holds the interpreter lock, and a 16 MB message of a million map entries would
+    stall every other client for a quarter of a second."""
     if raw is None:
         raise RequestError(
             grpc.StatusCode.INVALID_ARGUMENT, f"{method}: the call ended without a request message"
+        )
+    if len(raw) > limit:
+        raise RequestError(
+            grpc.StatusCode.RESOURCE_EXHAUSTED,
+            f"{method}: a request of {len(raw)} bytes is larger than any served model takes "
+            f"(at most {limit} bytes)",
         )
     try:
         return message_type.FromString(raw)

@@ -5,7 +5,9 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import sys
 import threading
+import time
 from pathlib import Path
 
 from xil_server.checkpoint import CONFIG_FILE, CheckpointError
@@ -68,3 +70,20 @@ def serve(config: ServerConfig, ready_file: Path | None = None) -> None:
     finished = server.drain()
     left = "" if finished else " (grace period over: open work was cancelled)"
     print(f"xil serve: stopped{left}", flush=True)
+    exit_promptly()
+
+
+def exit_promptly(wait_s: float = 1.0) -> None:
+    """Exit now even if a thread is still stuck in a call that gRPC failed to end: Python
+    joins non-daemon threads (gRPC's pool) at exit, and one stuck call would keep the process
+    up after the drain. Every call was cancelled by then, so nothing is lost."""
+    deadline = time.monotonic() + wait_s
+    for thread in threading.enumerate():
+        if thread is not threading.main_thread() and not thread.daemon:
+            thread.join(timeout=max(0.0, deadline - time.monotonic()))
+    stuck = [t.name for t in threading.enumerate() if t.is_alive() and not t.daemon]
+    if len(stuck) > 1:  # the main thread is always there
+        log.warning("exiting with %d threads still in calls", len(stuck) - 1)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)

@@ -11,7 +11,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent import futures
 from contextlib import contextmanager
 from typing import Any, TypeVar
@@ -163,6 +163,19 @@ class ModelHandle:
             raise CheckpointError(f"model {self.name!r}: the warm-up actions are not finite")
 
 
+def request_limit(models: Iterable[ModelHandle]) -> int:
+    """Bytes a request may have: twice the largest observation window any served model
+    takes, plus 1 MiB for the instruction, options and framing."""
+    largest = 0
+    for handle in models:
+        frame = sum(
+            int(np.prod(o.shape, dtype=np.int64)) * np.dtype(o.dtype).itemsize
+            for o in handle.engine.spec.observations
+        )
+        largest = max(largest, frame * handle.engine.config.obs_history)
+    return 2 * largest + (1 << 20)
+
+
 class PolicyServicer:
     """The four methods, stream-shaped over raw bytes (see :func:`handlers`)."""
 
@@ -188,6 +201,7 @@ class PolicyServicer:
         self.work = Limit(config.max_concurrent_rpcs, "requests in progress")
         self.watchdog = Watchdog()
         self.refusals = RateLimitedLog()
+        self.request_limit = request_limit(models.values())
 
     def handlers(self) -> grpc.GenericRpcHandler:
         def serialize(message: Any) -> bytes:
@@ -257,7 +271,8 @@ class PolicyServicer:
         def behavior(requests: Iterator[bytes], context: grpc.ServicerContext) -> Iterator[T]:
             try:
                 with self.threads.hold():
-                    request = parse(message_type, self._first(requests, context, method), method)
+                    raw = self._first(requests, context, method)
+                    request = parse(message_type, raw, method, self.request_limit)
                     result = body(request, context)
             except RequestError as err:
                 self.metrics.responses.labels(method, err.code.name).inc()
@@ -350,7 +365,7 @@ class _Stream:
         servicer = self.servicer
         servicer.sessions.touch(self.sid)
         try:
-            request = parse(pb.StreamRequest, raw, "StreamActions")
+            request = parse(pb.StreamRequest, raw, "StreamActions", servicer.request_limit)
             response = self._dispatch(request)
             servicer.metrics.responses.labels("StreamActions", "OK").inc()
             return response
@@ -436,8 +451,11 @@ class PolicyServer:
         self.servicer = PolicyServicer(self.models, default, config, self.metrics, self.sessions)
         # No maximum_concurrent_rpcs: grpcio would count calls from their arrival, before
         # authentication and before their message (calls.py); the servicer limits instead.
+        self.executor = futures.ThreadPoolExecutor(
+            max_workers=config.max_workers, thread_name_prefix="rpc"
+        )
         self.server = grpc.server(
-            futures.ThreadPoolExecutor(max_workers=config.max_workers, thread_name_prefix="rpc"),
+            self.executor,
             interceptors=self._interceptors(),
             options=[
                 ("grpc.max_receive_message_length", config.max_message_bytes),
@@ -555,6 +573,7 @@ class PolicyServer:
         self.close()
 
     def close(self) -> None:
+        self.executor.shutdown(wait=False, cancel_futures=True)  # idle RPC threads end
         self.sessions.shutdown()
         for handle in self.models.values():
             handle.batcher.close()
