@@ -1,29 +1,49 @@
-"""Soak test: many concurrent streaming sessions against one server for a fixed time.
+"""Soak test: many concurrent streaming sessions against one server, quiet or beside hostile
+clients.
 
-Starts ``xil serve`` for a model, then ``--clients`` sessions (spread over ``--processes``
-client processes, threads inside each) that each step an episode of observations through
-``StreamActions`` until ``--seconds`` have passed, resetting every ``--episode`` frames.
-Reports errors, latency percentiles and the server's resident memory after warm-up and at the
-end (growth must stay under 10 %). Prints a table and, last, one JSON line. All traffic is on
-loopback and the run stops by itself.
+Starts ``xil serve`` for a model, then ``--clients`` well-behaved sessions (spread over
+``--processes`` client processes, threads inside each) that each step an episode of
+observations through ``StreamActions`` for ``--seconds``, resetting every ``--episode``
+frames. Reports errors, chunks per second (over the time the sessions really ran), latency
+percentiles and the server's resident memory.
+
+``--hostile`` runs the sessions three times: quiet, then two passes beside hostile clients
+(stalled calls that never send their message, streams aborted after a garbage first message,
+undecodable unary calls, sessions cancelled mid-episode), then rounds of near-limit requests.
+It reports good-client errors, p50 / p99 for both modes, `xil_active_sessions` before and
+after, RSS after pass 1 and pass 2, RSS growth per near-limit round, and how long SIGTERM took
+to exit. All traffic is on loopback and the run stops by itself.
 
     python -m benchmarks.load [--clients 32] [--seconds 60] [--processes 4]
+    python -m benchmarks.load --hostile [--clients 8] [--seconds 10] [--processes 2]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import contextlib
 import multiprocessing as mp
+import queue
+import signal
+import socket
 import threading
 import time
+import urllib.request
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import percentiles, rss_mb, start_server, stop_server
+import grpc
+
+from benchmarks.common import percentiles, rss_mb, start_server, stop_server, write_result
 from clients.client import PolicyClient
+from xil import tensors
+from xil.v1 import policy_pb2 as pb
 from xil_server.runtime.engine import example_observations, load_engine
 from xil_server.serving.server import default_model_dir
+
+PREDICT = "/xil.v1.PolicyService/Predict"
+STREAM = "/xil.v1.PolicyService/StreamActions"
+NEAR_LIMIT_BYTES = 16 << 20  # the hostile server's message limit (near-limit requests)
 
 
 def client_process(
@@ -34,6 +54,7 @@ def client_process(
     frames = {k: v[:, -1] for k, v in frames.items()}  # (episode, *frame)
     latencies: list[float] = []
     errors: list[str] = []
+    spans: list[tuple[float, float]] = []  # (first step sent, last step answered) per session
     lock = threading.Lock()
 
     def run(i: int) -> None:
@@ -41,6 +62,7 @@ def client_process(
         with PolicyClient(target, timeout_s=60) as client:
             session = client.session(seed=i)
             step = 0
+            first = time.time()
             while time.monotonic() < stop_at:
                 frame = {k: v[step % episode] for k, v in frames.items()}
                 t0 = time.perf_counter()
@@ -55,16 +77,194 @@ def client_process(
                 step += 1
                 if step % episode == 0:
                     session.reset(seed=i + step)
+            last = time.time()
             session.close()
         with lock:
             latencies.extend(local)
+            spans.append((first, last))
 
     threads = [threading.Thread(target=run, args=(i,)) for i in range(sessions)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    out.put({"latencies": latencies, "errors": errors})
+    out.put({"latencies": latencies, "errors": errors, "spans": spans})
+
+
+def good_clients(args: argparse.Namespace, target: str, seconds: float) -> dict[str, Any]:
+    """Run the well-behaved sessions for ``seconds``; chunks per second over the wall time
+    the sessions actually ran (first step of any to last answer of any), not ``seconds``:
+    the client processes take a few seconds to start, and ran less than the window."""
+    stop_at = time.monotonic() + 5.0 + seconds  # 5 s for the processes to start
+    ctx = mp.get_context("spawn")
+    out = ctx.Queue()
+    per = [
+        args.clients // args.processes + (i < args.clients % args.processes)
+        for i in range(args.processes)
+    ]
+    workers = [
+        ctx.Process(target=client_process, args=(target, str(args.model), n, stop_at, args.episode, out))
+        for n in per if n
+    ]  # fmt: skip
+    for w in workers:
+        w.start()
+    results = [out.get(timeout=seconds + 180) for _ in workers]
+    for w in workers:
+        w.join(timeout=30)
+    latencies = [x for r in results for x in r["latencies"]]
+    errors = [e for r in results for e in r["errors"]]
+    spans = [s for r in results for s in r["spans"]]
+    duration = max(s[1] for s in spans) - min(s[0] for s in spans)
+    return {
+        "chunks": len(latencies),
+        "seconds_measured": round(duration, 2),
+        "chunks_per_s": round(len(latencies) / duration, 1),
+        "errors": len(errors),
+        "error_examples": errors[:3],
+        **{f"latency_{k}_ms": v for k, v in percentiles(latencies).items()},
+    }
+
+
+# --------------------------------------------------------------------------- hostile clients
+
+
+def hostile_round(target: str, frame: pb.StreamRequest) -> None:
+    """One of each kind of hostile traffic, each bounded in time."""
+    channel = grpc.insecure_channel(target)
+    try:
+        # Stalled unary calls: headers, then nothing (cancelled after a while).
+        stalled = [channel.stream_stream(PREDICT)(iter(queue.Queue().get, None)) for _ in range(8)]
+        # Streams aborted after a garbage first message.
+        for _ in range(8):
+            q: queue.Queue[bytes | None] = queue.Queue()
+            q.put(b"\xff\xfe garbage")
+            call = channel.stream_stream(STREAM)(iter(q.get, None))
+            time.sleep(0.002)
+            call.cancel()
+        # Undecodable unary messages.
+        for _ in range(8):
+            with contextlib.suppress(grpc.RpcError):
+                channel.unary_unary(PREDICT)(b"\xff\xff\xff\xff", timeout=5)
+        # Sessions cancelled mid-episode.
+        reset = pb.StreamRequest(reset=pb.Reset()).SerializeToString()
+        for _ in range(4):
+            messages = iter([reset, frame.SerializeToString()])
+            call = channel.stream_stream(STREAM)(messages)
+            with contextlib.suppress(grpc.RpcError, StopIteration):
+                next(call)
+            call.cancel()
+        time.sleep(0.2)
+        for call in stalled:
+            call.cancel()
+    finally:
+        channel.close()
+
+
+def hostile_clients(target: str, frame: pb.StreamRequest, seconds: float) -> threading.Thread:
+    def run() -> None:
+        stop_at = time.monotonic() + 5.0 + seconds  # as long as the good clients
+        while time.monotonic() < stop_at:
+            hostile_round(target, frame)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread
+
+
+def near_limit_round(target: str, count: int = 4) -> None:
+    """Requests just under the message limit (refused without being parsed)."""
+    payload = b"\x0a" + b"\xff" * 3 + b"\x01"  # a field header; the bytes are never parsed
+    raw = payload + b"\x00" * (NEAR_LIMIT_BYTES - len(payload) - 4096)
+    channel = grpc.insecure_channel(target, options=[("grpc.max_send_message_length", -1)])
+    try:
+        for _ in range(count):
+            with contextlib.suppress(grpc.RpcError):
+                channel.unary_unary(PREDICT)(raw, timeout=30)
+    finally:
+        channel.close()
+
+
+def scrape(port: int, name: str) -> float:
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as reply:
+        for line in reply.read().decode().splitlines():
+            if line.startswith(name + " "):
+                return float(line.split()[1])
+    raise KeyError(name)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def hostile_mode(args: argparse.Namespace) -> dict[str, Any]:
+    metrics_port = free_port()
+    proc, target = start_server(
+        ["--model", str(args.model), "--threads", str(args.threads),
+         "--max-message-bytes", str(NEAR_LIMIT_BYTES), "--metrics-port", str(metrics_port),
+         "--drain-s", "5", "--set", "first_message_s=2"]
+    )  # fmt: skip
+    engine = load_engine(Path(args.model), threads=1)
+    frame_obs = {
+        k: v[0, -1] for k, v in example_observations(engine.meta, engine.normalizer, 1).items()
+    }
+    frame = pb.StreamRequest(
+        frame=pb.Frame(observations=tensors.encode_map(frame_obs), predict=True)
+    )
+    result: dict[str, Any] = {}
+    try:
+        time.sleep(1.0)
+        sessions_baseline = scrape(metrics_port, "xil_active_sessions")
+        result["rss_start_mb"] = round(rss_mb(proc.pid), 1)
+        result["quiet"] = good_clients(args, target, args.seconds)
+        for name in ("hostile_pass1", "hostile_pass2"):
+            hostile = hostile_clients(target, frame, args.seconds)
+            result[name] = good_clients(args, target, args.seconds)
+            hostile.join()
+            time.sleep(2.5)  # the first-message bound lets every stalled call go
+            result[name]["rss_after_mb"] = round(rss_mb(proc.pid), 1)
+        rounds = []
+        for _ in range(args.rounds):
+            near_limit_round(target)
+            rounds.append(round(rss_mb(proc.pid), 1))
+        result["near_limit_rss_mb"] = rounds
+        result["near_limit_growth_last_round_mb"] = round(rounds[-1] - rounds[-2], 2)
+        time.sleep(2.5)
+        result["active_sessions_baseline"] = sessions_baseline
+        result["active_sessions_after"] = scrape(metrics_port, "xil_active_sessions")
+        start = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        result["sigterm_exit_code"] = proc.wait(timeout=60)
+        result["sigterm_exit_s"] = round(time.monotonic() - start, 2)
+    finally:
+        stop_server(proc)
+    p1, p2 = result["hostile_pass1"]["rss_after_mb"], result["hostile_pass2"]["rss_after_mb"]
+    result["rss_pass2_over_pass1_ratio"] = round(p2 / p1, 4)
+    quiet, loud = result["quiet"], result["hostile_pass2"]
+    result["p99_over_p50_quiet_ratio"] = round(quiet["latency_p99_ms"] / quiet["latency_p50_ms"], 2)
+    result["p99_over_p50_hostile_ratio"] = round(loud["latency_p99_ms"] / loud["latency_p50_ms"], 2)
+    result["good_client_errors"] = sum(
+        result[m]["errors"] for m in ("quiet", "hostile_pass1", "hostile_pass2")
+    )
+    return result
+
+
+def quiet_mode(args: argparse.Namespace) -> dict[str, Any]:
+    proc, target = start_server(["--model", str(args.model), "--threads", str(args.threads)])
+    try:
+        time.sleep(1.0)
+        rss_start = rss_mb(proc.pid)
+        summary = good_clients(args, target, args.seconds)
+        rss_end = rss_mb(proc.pid)
+    finally:
+        stop_server(proc)
+    return {
+        **summary,
+        "server_rss_start_mb": round(rss_start, 1),
+        "server_rss_end_mb": round(rss_end, 1),
+        "server_rss_growth_ratio": round((rss_end - rss_start) / rss_start, 4),
+    }
 
 
 def main() -> None:
@@ -75,56 +275,19 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--episode", type=int, default=20, help="frames between resets")
     parser.add_argument("--threads", type=int, default=2, help="server runtime threads")
+    parser.add_argument("--hostile", action="store_true", help="beside hostile clients")
+    parser.add_argument("--rounds", type=int, default=12, help="near-limit rounds (hostile)")
     args = parser.parse_args()
 
-    proc, target = start_server(["--model", str(args.model), "--threads", str(args.threads)])
-    try:
-        time.sleep(1.0)
-        rss_start = rss_mb(proc.pid)
-        stop_at = time.monotonic() + 3.0 + args.seconds  # 3 s to start the clients
-        ctx = mp.get_context("spawn")
-        out = ctx.Queue()
-        per = [
-            args.clients // args.processes + (i < args.clients % args.processes)
-            for i in range(args.processes)
-        ]
-        workers = [
-            ctx.Process(target=client_process, args=(target, str(args.model), n, stop_at, args.episode, out))
-            for n in per if n
-        ]  # fmt: skip
-        for w in workers:
-            w.start()
-        results = [out.get(timeout=args.seconds + 120) for _ in workers]
-        for w in workers:
-            w.join(timeout=30)
-        rss_end = rss_mb(proc.pid)
-    finally:
-        stop_server(proc)
-
-    latencies = [x for r in results for x in r["latencies"]]
-    errors = [e for r in results for e in r["errors"]]
-    growth = (rss_end - rss_start) / rss_start
-    summary = {
-        "benchmark": "load",
+    run = hostile_mode if args.hostile else quiet_mode
+    result = {
+        "mode": "hostile" if args.hostile else "quiet",
         "model": args.model.name,
         "clients": args.clients,
         "seconds": args.seconds,
-        "chunks": len(latencies),
-        "chunks_per_s": round(len(latencies) / args.seconds, 1),
-        "errors": len(errors),
-        **{f"latency_{k}_ms": v for k, v in percentiles(latencies).items()},
-        "server_rss_start_mb": round(rss_start, 1),
-        "server_rss_end_mb": round(rss_end, 1),
-        "server_rss_growth_ratio": round(growth, 4),
+        **run(args),
     }
-    print(f"{args.clients} streaming sessions for {args.seconds:g} s against {args.model.name}")
-    print(f"  chunks {summary['chunks']} ({summary['chunks_per_s']}/s), errors {len(errors)}")
-    print(f"  latency p50 {summary['latency_p50_ms']} ms, p95 {summary['latency_p95_ms']} ms, "
-          f"p99 {summary['latency_p99_ms']} ms")  # fmt: skip
-    print(f"  server memory {rss_start:.1f} MB -> {rss_end:.1f} MB ({100 * growth:+.1f} %)")
-    for e in errors[:5]:
-        print(f"  error: {e}")
-    print(json.dumps(summary))
+    write_result("load", result)
 
 
 if __name__ == "__main__":

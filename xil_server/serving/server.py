@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import logging
 import os
 import signal
@@ -41,10 +43,29 @@ def load_models(config: ServerConfig) -> dict[str, PolicyEngine]:
     return {config.model_name or engine.meta.name: engine}
 
 
+M_MMAP_THRESHOLD = -3  # glibc mallopt parameter
+LARGE_BUFFER_BYTES = 1 << 20
+
+
+def return_large_buffers() -> bool:
+    """Serve allocations of 1 MiB and more with their own mmap, returned to the system on
+    free. glibc's default threshold rises after a large buffer is freed, so the next large
+    request messages land in the heap, fragment it, and the server's resident memory grows
+    round after round of near-limit requests. A no-op (False) off glibc."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(M_MMAP_THRESHOLD, LARGE_BUFFER_BYTES))
+    except (OSError, AttributeError):  # musl and others have no mallopt
+        return False
+
+
 def serve(config: ServerConfig, ready_file: Path | None = None) -> None:
     """``config.threads``: the runtime's intra-op threads, 1 by default: at batch 1 a second
     thread gains little, and when a simulator or another process shares the cores, spinning
     threads are many times slower (README)."""
+    return_large_buffers()
     server = PolicyServer(load_models(config), config).start()
     for name, handle in server.models.items():
         components = "+".join(handle.engine.config.components().values())
