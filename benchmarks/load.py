@@ -227,9 +227,12 @@ def hostile_mode(args: argparse.Namespace) -> dict[str, Any]:
         rounds = []
         for _ in range(args.rounds):
             near_limit_round(target)
+            time.sleep(0.3)  # the round's buffers are freed
             rounds.append(round(rss_mb(proc.pid), 1))
         result["near_limit_rss_mb"] = rounds
         result["near_limit_growth_last_round_mb"] = round(rounds[-1] - rounds[-2], 2)
+        growth = (rounds[-1] - rounds[0]) / (len(rounds) - 1)
+        result["near_limit_growth_per_round_mb"] = round(growth, 2)
         time.sleep(2.5)
         result["active_sessions_baseline"] = sessions_baseline
         result["active_sessions_after"] = scrape(metrics_port, "xil_active_sessions")

@@ -28,6 +28,7 @@ from xil.v1 import policy_pb2 as pb
 from xil.v1 import policy_pb2_grpc as pb_grpc
 from xil_server.export.onnx import export_model
 from xil_server.runtime.engine import PolicyEngine, load_engine
+from xil_server.serving.batcher import BATCHED_ATOL
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.process import spawn_server
 from xil_server.serving.server import load_models
@@ -322,7 +323,9 @@ def test_metrics_and_batching(tiny_engine: PolicyEngine) -> None:
                 assert metric(text, "xil_active_sessions") == 1
             with pytest.raises(PolicyError):
                 client.predict(window, steps=0)
-        np.testing.assert_allclose(results[5], solo, atol=1e-5)  # batched == alone
+        # Batched == alone within the documented bound (docs/operations.md).
+        bound = BATCHED_ATOL * tiny_engine.normalizer.actions.scale
+        assert (np.abs(results[5] - solo) <= bound).all()
         text = scrape(server.metrics_port)
         assert metric(text, 'xil_batch_size_count{model="tiny"}') >= 3
         # 8 concurrent requests with a 50 ms window: some ran together.

@@ -19,6 +19,7 @@ from xil import tensors
 from xil.v1 import policy_pb2 as pb
 from xil.v1 import policy_pb2_grpc as pb_grpc
 from xil_server.runtime.engine import PolicyEngine
+from xil_server.serving.batcher import BATCHED_ATOL
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.service import PolicyServer
 from xil_server.serving.sessions import chunk_generator
@@ -124,6 +125,8 @@ def well_behaved(hardened: PolicyServer, tiny_engine: PolicyEngine) -> Iterator[
     frames = [observation(SPEC, seed=i) for i in range(6)]
     stop, failures, done = threading.Event(), [], [0]
 
+    bound = BATCHED_ATOL * tiny_engine.normalizer.actions.scale
+
     def expected(i: int) -> np.ndarray:
         # A seeded episode's chunk at frame i draws its noise from (seed, i).
         window = {k: np.stack([frames[max(i - 1, 0)][k], frames[i][k]])[None] for k in frames[0]}
@@ -136,7 +139,8 @@ def well_behaved(hardened: PolicyServer, tiny_engine: PolicyEngine) -> Iterator[
                     for i, frame in enumerate(frames):
                         got = session.step(frame)
                         want = expected(i)
-                        if got is None or not np.allclose(got.actions, want, atol=1e-5):
+                        # Possibly batched with a hostile request: the documented bound.
+                        if got is None or (np.abs(got.actions - want) > bound).any():
                             failures.append(i)
                         done[0] += 1
 
@@ -173,7 +177,8 @@ def test_undecodable_request_message(
     raw = channel.unary_unary("/xil.v1.PolicyService/Predict")  # bytes in, bytes out
     with pytest.raises(grpc.RpcError) as info:
         raw(b"\xff\xff\xff\xff not a protobuf", timeout=10, metadata=AUTH)
-    assert info.value.code() in (grpc.StatusCode.INTERNAL, grpc.StatusCode.INVALID_ARGUMENT)
+    assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "not a valid xil.v1.PredictRequest" in (info.value.details() or "")
 
 
 def test_deadline_too_short(stub: pb_grpc.PolicyServiceStub) -> None:
