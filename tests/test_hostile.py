@@ -133,6 +133,25 @@ def test_stalled_calls_hold_no_slot_and_are_dropped(
             s.close()
 
 
+def test_stalled_health_checks_are_bounded_too(
+    hostile: PolicyServer, stub: pb_grpc.PolicyServiceStub
+) -> None:
+    # Health is open to anyone: stalled checks take only the threads kept for health, and
+    # only for a second; PolicyService calls go on meanwhile.
+    channel = grpc.insecure_channel(hostile.target)
+    stalled = [Stalled(channel, "/grpc.health.v1.Health/Check") for _ in range(30)]
+    try:
+        time.sleep(0.3)
+        reply = stub.Predict(good_request(), timeout=10, metadata=AUTH)
+        assert tensors.decode(reply.chunk.actions).shape == (4, 7)
+        codes = {s.outcome() for s in stalled}
+        assert codes <= {grpc.StatusCode.CANCELLED, grpc.StatusCode.RESOURCE_EXHAUSTED}, codes
+        wait_for(lambda: health_ok(hostile.target))
+    finally:
+        for s in stalled:
+            s.close()
+
+
 # --------------------------------------------------------------------------- 2. empty token file
 
 

@@ -189,3 +189,45 @@ def raw_handlers(
             for name, (behavior, serializer) in methods.items()
         },
     )
+
+
+class BoundedUnary(grpc.ServerInterceptor):
+    """The same protection for unary methods the server does not register itself (health's
+    ``Check``, open to anyone): converted to the stream shape, so the call gets a thread
+    without waiting for its message, the message must arrive within ``bound_s``, and at
+    most ``cap`` such calls hold a thread at once (the threads PolicyService never takes).
+    Other methods pass through unchanged."""
+
+    def __init__(self, methods: tuple[str, ...], watchdog: Watchdog, bound_s: float, cap: int):
+        self.methods = methods
+        self.watchdog = watchdog
+        self.bound_s = bound_s
+        self.limit = Limit(cap, "concurrent health checks")
+
+    def intercept_service(self, continuation, handler_call_details):
+        handler = continuation(handler_call_details)
+        method = handler_call_details.method
+        if handler is None or method not in self.methods or handler.unary_unary is None:
+            return handler
+        unary, deserialize = handler.unary_unary, handler.request_deserializer
+
+        def behavior(requests: Iterator[bytes], context: grpc.ServicerContext) -> Iterator[Any]:
+            try:
+                with self.limit.hold():
+                    raw = first_message(requests, context, self.watchdog, self.bound_s)
+                    if raw is None:
+                        raise RequestError(grpc.StatusCode.INVALID_ARGUMENT, "no request message")
+                    try:
+                        request = deserialize(raw) if deserialize else raw
+                    except Exception:
+                        raise RequestError(
+                            grpc.StatusCode.INVALID_ARGUMENT, f"{method}: undecodable request"
+                        ) from None
+                    return iter((unary(request, context),))
+            except RequestError as err:
+                context.abort(err.code, err.message)
+                raise AssertionError("unreachable") from None
+
+        return grpc.stream_stream_rpc_method_handler(
+            behavior, request_deserializer=None, response_serializer=handler.response_serializer
+        )

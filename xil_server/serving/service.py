@@ -31,6 +31,7 @@ from xil_server.samplers import StepRangeError
 from xil_server.serving.auth import TokenAuthInterceptor
 from xil_server.serving.batcher import Batcher, Job, wait_result
 from xil_server.serving.calls import (
+    BoundedUnary,
     Limit,
     RateLimitedLog,
     Watchdog,
@@ -494,13 +495,22 @@ class PolicyServer:
         return ModelHandle(name, engine, batcher)
 
     def _interceptors(self) -> list[grpc.ServerInterceptor]:
+        # Health checks need no token: stalled ones are bounded like PolicyService calls,
+        # on the threads kept for them.
+        health_check = BoundedUnary(
+            ("/grpc.health.v1.Health/Check",),
+            self.servicer.watchdog,
+            min(1.0, self.config.first_message_s),
+            self.config.health_reserve,
+        )
         tokens = self.config.tokens()
         if not tokens:
             if self.config.auth_configured():  # the config validator refuses this first
                 raise ConfigError("authentication is configured but no token was found")
-            return []
+            return [health_check]
         refused = self.metrics.responses
-        return [TokenAuthInterceptor(tokens, lambda m: refused.labels(m, "UNAUTHENTICATED").inc())]
+        auth = TokenAuthInterceptor(tokens, lambda m: refused.labels(m, "UNAUTHENTICATED").inc())
+        return [health_check, auth]
 
     def _bind(self, address: str) -> int:
         tls = self.config.tls
