@@ -290,6 +290,13 @@ def main() -> None:
         "seconds": args.seconds,
         **run(args),
     }
+    for name in ("quiet", "hostile_pass1", "hostile_pass2"):
+        part = result.get(name, result) if args.hostile else result
+        print(f"{name if args.hostile else 'quiet'}: {part['chunks']} chunks in "
+              f"{part['seconds_measured']} s ({part['chunks_per_s']}/s), errors {part['errors']}, "
+              f"p50 {part['latency_p50_ms']} ms, p99 {part['latency_p99_ms']} ms")  # fmt: skip
+        if not args.hostile:
+            break
     write_result("load", result)
 
 

@@ -79,8 +79,10 @@ class Watchdog:
         key = next(self._ids)
         with self._cond:
             self._contexts[key] = context
-            heapq.heappush(self._heap, (time.monotonic() + seconds, key))
-            self._cond.notify()
+            entry = (time.monotonic() + seconds, key)
+            heapq.heappush(self._heap, entry)
+            if self._heap[0] is entry:  # only an earlier deadline needs the thread awake
+                self._cond.notify()
         try:
             yield
         finally:
