@@ -424,6 +424,11 @@ def slow_server(engine: PolicyEngine, **batching: Any) -> PolicyServer:
     return PolicyServer({"slow": engine}, config).start()
 
 
+def running(server: PolicyServer) -> bool:
+    """The slow model's worker is running a batch (the one the test sent)."""
+    return bool(server.models["slow"].batcher._in_hand)
+
+
 def batches_run(server: PolicyServer) -> float:
     return float(server.metrics.batch_size.labels("slow")._sum.get())  # type: ignore[attr-defined]
 
@@ -432,9 +437,8 @@ def test_queue_is_bounded_and_cancelled_work_is_not_run(slow_engine: PolicyEngin
     server = slow_server(slow_engine, max_queue=2)
     try:
         stub = pb_grpc.PolicyServiceStub(grpc.insecure_channel(server.target))
-        running = stub.Predict.future(good_request(denoising_steps=SLOW_STEPS), timeout=60)
-        wait_for(lambda: batches_run(server) == 1 and len(server.models["slow"].batcher) == 0)
-        wait_for(lambda: len(server.servicer.work) == 1)
+        slow = stub.Predict.future(good_request(denoising_steps=SLOW_STEPS), timeout=60)
+        wait_for(lambda: running(server))
         queued = [
             stub.Predict.future(good_request(denoising_steps=1), timeout=60) for _ in range(2)
         ]
@@ -444,7 +448,9 @@ def test_queue_is_bounded_and_cancelled_work_is_not_run(slow_engine: PolicyEngin
         assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
         assert "queued" in info.value.details()
         queued[0].cancel()  # the client gives up: its queued job must not run
-        running.result()
+        batcher = server.models["slow"].batcher
+        wait_for(lambda: any(j.future.cancelled() for q in batcher._queues.values() for j in q))
+        slow.result()
         queued[1].result()
         wait_for(lambda: len(server.models["slow"].batcher) == 0)
         assert batches_run(server) == 3  # warm-up, the slow request, the one not cancelled
@@ -532,15 +538,15 @@ def test_one_bad_row_fails_alone(tiny_model: Path) -> None:
 def test_close_fails_pending_work(slow_engine: PolicyEngine) -> None:
     server = slow_server(slow_engine)
     stub = pb_grpc.PolicyServiceStub(grpc.insecure_channel(server.target))
-    running = stub.Predict.future(good_request(denoising_steps=SLOW_STEPS), timeout=60)
-    wait_for(lambda: len(server.servicer.work) == 1)
+    slow = stub.Predict.future(good_request(denoising_steps=SLOW_STEPS), timeout=60)
+    wait_for(lambda: running(server))
     pending = stub.Predict.future(good_request(denoising_steps=SLOW_STEPS), timeout=60)
     wait_for(lambda: len(server.models["slow"].batcher) == 1)
     server.models["slow"].batcher.close()
     with pytest.raises(grpc.RpcError) as info:
         pending.result(timeout=5)  # failed at once, not run
     assert info.value.code() == grpc.StatusCode.UNAVAILABLE
-    running.result(timeout=60)
+    slow.result(timeout=60)
     server.stop()
 
 
@@ -556,7 +562,7 @@ def test_short_requests_do_not_wait_behind_every_long_one(slow_engine: PolicyEng
             return future
 
         calls = [call("long0", SLOW_STEPS)]
-        wait_for(lambda: len(server.servicer.work) == 1)
+        wait_for(lambda: running(server))
         calls += [call(f"long{i}", SLOW_STEPS) for i in (1, 2, 3)]
         wait_for(lambda: len(server.models["slow"].batcher) == 3)
         calls.append(call("short", 1))
