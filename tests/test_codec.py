@@ -39,6 +39,8 @@ def test_round_trip(array: np.ndarray) -> None:
         (pb.Tensor(dtype="float32", shape=[-1], data=b""), "negative"),
         (pb.Tensor(dtype="float32", shape=[1] * 9, data=b"\0" * 4), "rank 9"),
         (pb.Tensor(dtype="uint8", shape=[1 << 20, 1 << 20], data=b""), "exceed the limit"),
+        # Zero elements, but no array can have this shape.
+        (pb.Tensor(dtype="float32", shape=[0, 1 << 62, 1 << 62], data=b""), "dimension beyond"),
     ],
 )
 def test_malformed_tensors_raise_typed_errors(msg: pb.Tensor, match: str) -> None:

@@ -458,6 +458,26 @@ def test_queue_is_bounded_and_cancelled_work_is_not_run(slow_engine: PolicyEngin
         server.stop()
 
 
+def test_a_waiting_request_lets_go_at_its_deadline(slow_engine: PolicyEngine) -> None:
+    server = slow_server(slow_engine)
+    try:
+        stub = pb_grpc.PolicyServiceStub(grpc.insecure_channel(server.target))
+        slow = [stub.Predict.future(good_request(denoising_steps=SLOW_STEPS), timeout=60)]
+        wait_for(lambda: running(server))
+        slow.append(stub.Predict.future(good_request(denoising_steps=SLOW_STEPS), timeout=60))
+        wait_for(lambda: len(server.models["slow"].batcher) == 1)
+        with pytest.raises(grpc.RpcError) as info:
+            stub.Predict(good_request(denoising_steps=1), timeout=0.2)
+        assert info.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        # Its RPC thread is free again while the worker is still busy with the slow ones.
+        wait_for(lambda: len(server.servicer.threads) == 2)
+        assert running(server)
+        for call in slow:
+            call.result()
+    finally:
+        server.stop()
+
+
 def test_a_crashed_worker_restarts_and_health_says_so(tiny_model: Path) -> None:
     engine = load_engine(tiny_model)
     server = PolicyServer({"tiny": engine}, ServerConfig(port=0)).start()
