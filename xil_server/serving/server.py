@@ -86,7 +86,11 @@ def serve(config: ServerConfig, ready_file: Path | None = None) -> None:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    stop.wait()
+    # Wait in short slices: the kernel may deliver SIGTERM to any thread (gRPC's and ours
+    # included), and Python runs its handler only when the main thread wakes up; a wait
+    # without a timeout could sleep through the signal.
+    while not stop.wait(0.2):
+        pass
     print(f"xil serve: draining (up to {config.drain_s:g} s for in-flight requests)", flush=True)
     finished = server.drain()
     left = "" if finished else " (grace period over: open work was cancelled)"
