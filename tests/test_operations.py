@@ -28,6 +28,7 @@ from xil.v1 import policy_pb2 as pb
 from xil.v1 import policy_pb2_grpc as pb_grpc
 from xil_server.export.onnx import export_model
 from xil_server.runtime.engine import PolicyEngine, load_engine
+from xil_server.serving.batcher import BATCHED_ATOL
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.process import spawn_server
 from xil_server.serving.server import load_models
@@ -322,7 +323,9 @@ def test_metrics_and_batching(tiny_engine: PolicyEngine) -> None:
                 assert metric(text, "xil_active_sessions") == 1
             with pytest.raises(PolicyError):
                 client.predict(window, steps=0)
-        np.testing.assert_allclose(results[5], solo, atol=1e-5)  # batched == alone
+        # Batched == alone within the documented bound (docs/operations.md).
+        bound = BATCHED_ATOL * tiny_engine.normalizer.actions.scale
+        assert (np.abs(results[5] - solo) <= bound).all()
         text = scrape(server.metrics_port)
         assert metric(text, 'xil_batch_size_count{model="tiny"}') >= 3
         # 8 concurrent requests with a 50 ms window: some ran together.
@@ -402,9 +405,14 @@ def test_session_survives_a_server_restart(tiny_model: Path, tmp_path: Path) -> 
             proc.wait()
             proc, _ = start(["--model", str(tiny_model), "--port", port])
             chunk = session.step(frames[2])  # reconnects, replays frames[1], continues
-            assert chunk is not None and chunk.actions.shape == (4, 7)
             assert session.reconnected == 1
-            assert session.step(frames[3]) is not None  # and goes on as usual
+            after = session.step(frames[3])  # and goes on as usual
+            # The same episode as one that never broke: same history, same noise stream.
+            unbroken = client.session(seed=3)
+            want = [unbroken.step(f) for f in frames]
+            assert chunk is not None and after is not None
+            np.testing.assert_array_equal(chunk.actions, want[2].actions)  # type: ignore[union-attr]
+            np.testing.assert_array_equal(after.actions, want[3].actions)  # type: ignore[union-attr]
     finally:
         proc.kill()
         proc.wait()
@@ -430,18 +438,23 @@ def test_unary_calls_wait_out_a_short_outage(tiny_model: Path, tmp_path: Path) -
 
 
 def test_concurrent_rpc_cap(slow_model: Path) -> None:
-    config = ServerConfig(port=0, max_concurrent_rpcs=1, max_workers=4)
+    config = ServerConfig(port=0, max_concurrent_rpcs=1, max_workers=8)
     server = PolicyServer({"slow": load_engine(slow_model, threads=1)}, config).start()
     try:
         window = observation(SPEC, (2,))
         with PolicyClient(server.target, timeout_s=120) as client:
             slow = threading.Thread(target=lambda: client.predict(window, steps=SLOW_STEPS))
             slow.start()
-            time.sleep(0.2)  # the one allowed RPC is in flight
+            wait_for(lambda: len(server.servicer.work) == 1)  # the one allowed request runs
             stub = pb_grpc.PolicyServiceStub(grpc.insecure_channel(server.target))
+            request = pb.PredictRequest(observations=tensors.encode_map(window))
             with pytest.raises(grpc.RpcError) as info:
-                stub.GetPolicyInfo(pb.GetPolicyInfoRequest(), timeout=10)
+                stub.Predict(request, timeout=10)
             assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            assert "limit of 1 requests in progress" in (info.value.details() or "")
+            # Info and health are not work: never charged to the cap.
+            assert stub.GetPolicyInfo(pb.GetPolicyInfoRequest(), timeout=10).model == "slow"
+            assert health_status(server.target) == health_pb2.HealthCheckResponse.SERVING
             slow.join()
             assert client.predict(window).actions.shape == (4, 7)  # capacity is back
     finally:

@@ -52,13 +52,23 @@ def decode(msg: pb.Tensor, name: str = "tensor", max_elements: int = 1 << 26) ->
         count *= d
     if count > max_elements:
         raise TensorTooLarge(f"{name}: {count} elements exceed the limit of {max_elements}")
+    # Each dimension on its own too: a zero elsewhere makes the product small, but numpy
+    # cannot even describe a shape like [0, 2**62, 2**62].
+    if any(d > max_elements for d in shape):
+        raise TensorError(
+            f"{name}: shape {list(shape)} has a dimension beyond the limit of {max_elements} "
+            "(no tensor of that shape can be represented)"
+        )
     expected = count * dtype.itemsize
     if len(msg.data) != expected:
         raise TensorError(
             f"{name}: {len(msg.data)} data bytes do not match shape {list(shape)} of "
             f"{msg.dtype} ({expected} bytes expected)"
         )
-    return np.frombuffer(msg.data, dtype=dtype).reshape(shape)
+    try:
+        return np.frombuffer(msg.data, dtype=dtype).reshape(shape)
+    except ValueError as err:  # a shape numpy cannot represent, whatever its byte count
+        raise TensorError(f"{name}: shape {list(shape)} cannot be represented ({err})") from None
 
 
 def encode_map(arrays: dict[str, np.ndarray]) -> dict[str, pb.Tensor]:

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import logging
 import os
 import signal
+import sys
 import threading
+import time
 from pathlib import Path
 
 from xil_server.checkpoint import CONFIG_FILE, CheckpointError
@@ -39,10 +43,29 @@ def load_models(config: ServerConfig) -> dict[str, PolicyEngine]:
     return {config.model_name or engine.meta.name: engine}
 
 
+M_MMAP_THRESHOLD = -3  # glibc mallopt parameter
+LARGE_BUFFER_BYTES = 1 << 20
+
+
+def return_large_buffers() -> bool:
+    """Serve allocations of 1 MiB and more with their own mmap, returned to the system on
+    free. glibc's default threshold rises after a large buffer is freed, so the next large
+    request messages land in the heap, fragment it, and the server's resident memory grows
+    round after round of near-limit requests. A no-op (False) off glibc."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(M_MMAP_THRESHOLD, LARGE_BUFFER_BYTES))
+    except (OSError, AttributeError):  # musl and others have no mallopt
+        return False
+
+
 def serve(config: ServerConfig, ready_file: Path | None = None) -> None:
     """``config.threads``: the runtime's intra-op threads, 1 by default: at batch 1 a second
     thread gains little, and when a simulator or another process shares the cores, spinning
     threads are many times slower (README)."""
+    return_large_buffers()
     server = PolicyServer(load_models(config), config).start()
     for name, handle in server.models.items():
         components = "+".join(handle.engine.config.components().values())
@@ -63,8 +86,29 @@ def serve(config: ServerConfig, ready_file: Path | None = None) -> None:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    stop.wait()
+    # Wait in short slices: the kernel may deliver SIGTERM to any thread (gRPC's and ours
+    # included), and Python runs its handler only when the main thread wakes up; a wait
+    # without a timeout could sleep through the signal.
+    while not stop.wait(0.2):
+        pass
     print(f"xil serve: draining (up to {config.drain_s:g} s for in-flight requests)", flush=True)
     finished = server.drain()
     left = "" if finished else " (grace period over: open work was cancelled)"
     print(f"xil serve: stopped{left}", flush=True)
+    exit_promptly()
+
+
+def exit_promptly(wait_s: float = 1.0) -> None:
+    """Exit now even if a thread is still stuck in a call that gRPC failed to end: Python
+    joins non-daemon threads (gRPC's pool) at exit, and one stuck call would keep the process
+    up after the drain. Every call was cancelled by then, so nothing is lost."""
+    deadline = time.monotonic() + wait_s
+    for thread in threading.enumerate():
+        if thread is not threading.main_thread() and not thread.daemon:
+            thread.join(timeout=max(0.0, deadline - time.monotonic()))
+    stuck = [t.name for t in threading.enumerate() if t.is_alive() and not t.daemon]
+    if len(stuck) > 1:  # the main thread is always there
+        log.warning("exiting with %d threads still in calls", len(stuck) - 1)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
