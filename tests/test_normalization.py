@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
-from xil_server.config import NormalizationConfig
+from xil_server.config import (
+    DP3EncoderConfig,
+    NormalizationConfig,
+    PolicyConfig,
+    StateEncoderConfig,
+)
 from xil_server.normalization import Affine, Normalizer
 
 
@@ -188,6 +193,8 @@ def test_to_tensors_from_tensors_round_trip(tmp_path: Path) -> None:
     assert set(flat) == {
         "action.shift",
         "action.scale",
+        "action.min",
+        "action.max",
         *(f"obs.{k}.{p}" for k in ("pos", "hinge", "grid") for p in ("shift", "scale")),
     }
     # Through a real safetensors file, as in a checkpoint.
@@ -227,3 +234,85 @@ def test_from_tensors_key_never_fitted() -> None:
         Normalizer.from_tensors(flat, ["pos", "velocity"])
     message = str(info.value)
     assert "obs.velocity.shift" in message and "obs.velocity.scale" in message
+
+
+# --------------------------------------------------------------------------- point clouds
+
+
+def point_policy(**normalization: object) -> PolicyConfig:
+    return PolicyConfig(
+        encoders=(DP3EncoderConfig(key="cloud"), StateEncoderConfig(keys=("pos",))),
+        normalization=NormalizationConfig(**normalization),
+    )
+
+
+def clouds(n: int = 64, points: int = 32, seed: int = 0) -> dict[str, np.ndarray]:
+    """(n, points, 3) clouds, each channel with its own mean and spread; 'pos' (n, 3)."""
+    rng = np.random.default_rng(seed)
+    cloud = rng.normal(size=(n, points, 3)) * [0.1, 0.5, 2.0] + [1.0, -3.0, 0.5]
+    return {"cloud": cloud.astype(np.float32), "pos": data(n, seed)[0]["pos"]}
+
+
+def fit_policy(policy: PolicyConfig, obs: dict[str, np.ndarray]) -> Normalizer:
+    actions = np.random.default_rng(1).normal(size=(len(obs["pos"]), 2)).astype(np.float32)
+    return Normalizer.fit(obs, actions, policy.normalization, policy.per_channel_keys())
+
+
+def test_point_clouds_get_one_shift_and_scale_per_channel() -> None:
+    obs = clouds()
+    aff = fit_policy(point_policy(), obs).observations["cloud"]
+    # Stored tiled to the frame shape (P, C): the checkpoint format and the shape checks hold.
+    assert aff.shift.shape == aff.scale.shape == (32, 3)
+    pooled = obs["cloud"].reshape(-1, 3).astype(np.float64)
+    np.testing.assert_allclose(aff.shift, np.broadcast_to(pooled.mean(0), (32, 3)), rtol=1e-5)
+    np.testing.assert_allclose(aff.scale, np.broadcast_to(pooled.std(0), (32, 3)), rtol=1e-4)
+
+
+def test_per_channel_normalization_commutes_with_point_order() -> None:
+    """The point encoder max-pools over points, so permuting the points of a cloud must
+    permute its normalized points and nothing else; per-slot statistics break that."""
+    obs = clouds()
+    norm = fit_policy(point_policy(), obs)
+    cloud = obs["cloud"][:4]
+    order = np.random.default_rng(2).permutation(32)
+    permuted_then = norm.normalize_observations({"cloud": cloud[:, order]})["cloud"]
+    then_permuted = norm.normalize_observations({"cloud": cloud})["cloud"][:, order]
+    np.testing.assert_allclose(permuted_then, then_permuted, rtol=1e-6, atol=1e-6)
+
+
+def test_per_channel_opt_out_fits_per_point_slot() -> None:
+    obs = clouds()
+    aff = fit_policy(point_policy(per_channel=()), obs).observations["cloud"]
+    np.testing.assert_allclose(aff.shift, obs["cloud"].mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(aff.scale, obs["cloud"].std(0), rtol=1e-4)
+
+
+def test_unnormalized_key_passes_through() -> None:
+    obs = clouds()
+    norm = fit_policy(point_policy(unnormalized=("pos",)), obs)
+    np.testing.assert_array_equal(norm.normalize_observations(obs)["pos"], obs["pos"])
+    assert not np.allclose(norm.normalize_observations(obs)["cloud"], obs["cloud"])
+
+
+def test_normalization_keys_must_be_read_by_an_encoder() -> None:
+    with pytest.raises(ValueError, match=r"normalization.unnormalized names \['velocity'\]"):
+        point_policy(unnormalized=("velocity",))
+
+
+def test_per_channel_needs_point_frames() -> None:
+    with pytest.raises(ValueError, match="'pos' has frames of shape \\(3,\\)"):
+        fit_policy(point_policy(per_channel=("pos",)), clouds())
+
+
+def test_checkpoint_fitted_per_point_slot_loads_faithfully() -> None:
+    """Statistics saved before per-channel fitting (per slot, no action range) load and
+    normalize each slot with its own statistics, exactly as that model was trained."""
+    obs = clouds()
+    old = fit_policy(point_policy(per_channel=()), obs)
+    flat = {k: v for k, v in old.to_tensors().items() if k not in ("action.min", "action.max")}
+    back = Normalizer.from_tensors(flat, ["cloud", "pos"])
+    cloud = obs["cloud"][:3]
+    per_slot = (cloud - obs["cloud"].mean(0)) / obs["cloud"].std(0)
+    out = back.normalize_observations({"cloud": cloud})["cloud"]
+    np.testing.assert_allclose(out, per_slot, rtol=1e-4, atol=1e-5)
+    assert back.action_range is None

@@ -68,7 +68,8 @@ def test_ideal_denoiser_recovers_the_data_point(head: HeadConfig, steps: int) ->
     if steps > step_range(head).max:
         pytest.skip("BC has one step")
     plan = make_plan(head, steps)
-    out = run_plan(plan, ideal(head), request_noise([np.random.default_rng(0)], (2, 7)), 1)
+    unit = (-np.ones(7), np.ones(7))
+    out = run_plan(plan, ideal(head), request_noise([np.random.default_rng(0)], (2, 7)), 1, unit)
     np.testing.assert_allclose(out, TARGET, atol=1e-4)
 
 

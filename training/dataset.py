@@ -133,8 +133,11 @@ class DemoDataset:
             task=task,
         )
 
-    def fit_normalizer(self, config: NormalizationConfig) -> Normalizer:
-        return Normalizer.fit(self.obs, self.actions, config)
+    def fit_normalizer(
+        self, config: NormalizationConfig, point_keys: tuple[str, ...] = ()
+    ) -> Normalizer:
+        """``point_keys``: point-cloud keys, normalized per channel (see Normalizer.fit)."""
+        return Normalizer.fit(self.obs, self.actions, config, point_keys)
 
     def normalized(self, normalizer: Normalizer) -> DemoDataset:
         """A copy with observations and actions normalized once, up front."""

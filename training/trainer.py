@@ -149,7 +149,9 @@ class Trainer:
         if self.language is not None:
             raw.check_instructions(self.language, Path(cfg.data))
         self.spec = raw.spec(cfg.task, cfg.control_rate_hz)
-        self.normalizer: Normalizer = raw.fit_normalizer(cfg.policy.normalization)
+        self.normalizer: Normalizer = raw.fit_normalizer(
+            cfg.policy.normalization, cfg.policy.per_channel_keys()
+        )
         self.data = raw.normalized(self.normalizer)
         self.policy = Policy(cfg.policy, self.spec)
         self.ema = EMA(self.policy, cfg.ema_decay)

@@ -315,9 +315,10 @@ class DDPMConfig(Strict):
     # 0: deterministic DDIM; 1: as much fresh noise per step as ancestral DDPM sampling.
     eta: float = Field(0.0, ge=0.0, le=1.0)
     default_steps: int = Field(4, ge=1)
-    # Clip each step's clean-action estimate to [-clip_sample, clip_sample] (normalized
-    # actions, as with min-max normalization; None: no clip). Near t = T the estimate
-    # divides by sqrt(alpha-bar) ~ 1e-3, so clipping keeps the first steps well-conditioned.
+    # Clip each step's clean-action estimate to the normalized training range, widened
+    # clip_sample times about its centre (min-max actions: [-clip_sample, clip_sample];
+    # None: no clip). Near t = T the estimate divides by sqrt(alpha-bar) ~ 1e-3, so
+    # clipping keeps the first steps well-conditioned.
     clip_sample: float | None = Field(1.0, gt=0)
 
     @model_validator(mode="after")
@@ -359,8 +360,18 @@ HeadConfig = Annotated[BesoConfig | DDPMConfig | RFConfig | BCConfig, Field(disc
 
 
 class NormalizationConfig(Strict):
+    """How the statistics are fitted (docs/numerics.md). They are stored full-frame-shaped
+    with the checkpoint, so serving applies them elementwise whatever was chosen here."""
+
     observations: Literal["gaussian", "none"] = "gaussian"
     actions: Literal["minmax", "gaussian", "none"] = "minmax"
+    # Keys whose frame is (N points, C channels) with interchangeable points: one shift and
+    # scale per channel over all points, so the normalized cloud stays a set (the max-pool
+    # of a point encoder relies on it). None: the keys the point-cloud encoders read;
+    # () fits every key per element (what checkpoints before this option were fitted with).
+    per_channel: tuple[str, ...] | None = None
+    # Float keys left as they are (shift 0, scale 1), e.g. already-normalized inputs.
+    unnormalized: tuple[str, ...] = ()
 
 
 class PolicyConfig(Strict):
@@ -382,7 +393,18 @@ class PolicyConfig(Strict):
         if self.dim % heads:
             raise ValueError(f"dim ({self.dim}) must be divisible by backbone.n_heads ({heads})")
         self._check_language()
+        self._check_normalization()
         return self
+
+    def _check_normalization(self) -> None:
+        norm, keys = self.normalization, self.observation_keys()
+        for field in ("per_channel", "unnormalized"):
+            unknown = [k for k in getattr(norm, field) or () if k not in keys]
+            if unknown:
+                raise ValueError(
+                    f"normalization.{field} names {unknown}, which no encoder reads "
+                    f"(observation keys: {list(keys)})"
+                )
 
     def _check_language(self) -> None:
         languages = [e.type for e in self.encoders if isinstance(e, LanguageConfig)]
@@ -403,6 +425,13 @@ class PolicyConfig(Strict):
     def language(self) -> LanguageConfig | None:
         """The language encoder's config, None for a policy without language goals."""
         return next((e for e in self.encoders if isinstance(e, LanguageConfig)), None)
+
+    def per_channel_keys(self) -> tuple[str, ...]:
+        """Observation keys normalized per channel over their point axis."""
+        if self.normalization.per_channel is not None:
+            return self.normalization.per_channel
+        points = (DP3EncoderConfig, PointAttentionEncoderConfig)
+        return tuple(e.key for e in self.encoders if isinstance(e, points))
 
     def observation_keys(self) -> tuple[str, ...]:
         """Every observation key some encoder reads, in first-use order."""

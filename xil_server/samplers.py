@@ -61,7 +61,9 @@ class SamplingPlan:
     next_from_x: np.ndarray  # (S,) x' = next_from_x * x + next_from_x0 * x0 + noise_coef * z
     next_from_x0: np.ndarray  # (S,)
     noise_coef: np.ndarray  # (S,)
-    clip: float | None = None  # x0 is clipped to [-clip, clip] (normalized actions)
+    # x0 is clipped to the action bounds widened ``clip`` times about their centre (None: no
+    # clip); the bounds come from the normalizer (run_plan's ``bounds``).
+    clip: float | None = None
 
     @property
     def steps(self) -> int:
@@ -226,16 +228,42 @@ Denoise = Callable[[np.ndarray, np.ndarray], np.ndarray]
 NoiseSource = Callable[[], np.ndarray]
 
 
-def run_plan(plan: SamplingPlan, denoise: Denoise, noise: NoiseSource, batch: int) -> np.ndarray:
-    """Execute ``plan``; ``denoise(x_in (B,Ta,Da), level (B,)) -> (B,Ta,Da)``, ``noise() -> (B,Ta,Da)``."""
+Bounds = tuple[np.ndarray, np.ndarray]
+
+
+def x0_box(plan: SamplingPlan, bounds: Bounds | None) -> Bounds | None:
+    """The box each step's x0 is clipped to: ``bounds`` (low (Da,), high (Da,)) normalized,
+    widened ``plan.clip`` times about its centre; None for a plan that does not clip."""
+    if plan.clip is None:
+        return None
+    if bounds is None:
+        raise ValueError("this plan clips x0 (clip_sample), so it needs the action bounds")
+    low, high = (np.asarray(b, np.float64) for b in bounds)
+    centre, half = (high + low) / 2, (high - low) / 2 * plan.clip
+    return (centre - half).astype(np.float32), (centre + half).astype(np.float32)
+
+
+def run_plan(
+    plan: SamplingPlan,
+    denoise: Denoise,
+    noise: NoiseSource,
+    batch: int,
+    bounds: Bounds | None = None,
+) -> np.ndarray:
+    """Execute ``plan``; ``denoise(x_in (B,Ta,Da), level (B,)) -> (B,Ta,Da)``, ``noise() -> (B,Ta,Da)``.
+
+    ``bounds``: the normalized training range of the actions, (low (Da,), high (Da,)), used
+    by plans that clip x0 (DDPM's clip_sample); the final sample is returned unclipped.
+    """
     c = {name: getattr(plan, name).astype(np.float32) for name in _COEFFICIENTS}
+    box = x0_box(plan, bounds)
     x = np.float32(plan.init_scale) * noise()
     for i in range(plan.steps):
         level = np.full((batch,), plan.noise_level[i], dtype=np.float32)
         pred = denoise(c["input_scale"][i] * x, level)
         x0 = c["x0_from_x"][i] * x + c["x0_from_pred"][i] * pred
-        if plan.clip is not None:
-            x0 = np.clip(x0, -plan.clip, plan.clip)
+        if box is not None:
+            x0 = np.clip(x0, *box)
         x = c["next_from_x"][i] * x + c["next_from_x0"][i] * x0
         if plan.noise_coef[i] > 0:
             x = x + c["noise_coef"][i] * noise()

@@ -60,6 +60,7 @@ class PolicyEngine:
         self.meta = meta
         self.normalizer = normalizer
         self.steps = step_range(meta.policy.head)
+        self.action_bounds()  # a model whose clip bound is unknown fails at load
         language = meta.policy.language()
         # Embeddings depend only on the instruction: computed once per distinct one.
         self.language = (
@@ -73,6 +74,14 @@ class PolicyEngine:
         without a language encoder takes (and ignores) any."""
         if self.language is not None:
             self.language.check(instruction)
+
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The normalized training range of the actions, (low (Da,), high (Da,)): sampled
+        actions are clipped to it (and DDPM's x0 to it, widened by clip_sample)."""
+        try:
+            return self.normalizer.action_bounds(self.config.normalization.actions)
+        except ValueError as err:
+            raise CheckpointError(f"model {self.meta.name!r}: {err}") from None
 
     @property
     def spec(self):
@@ -108,11 +117,12 @@ class PolicyEngine:
             normalized[LANGUAGE_KEY] = self.language(texts)
         context = self.runtime.encode(normalized)
         noise = request_noise(generators, (self.config.chunk, self.spec.action_dim))
-        x = run_plan(
-            plan, lambda x_in, level: self.runtime.denoise(context, x_in, level), noise, batch
-        )
-        # The model works in [-1, 1] (min-max) space; clip there, then map back and bound.
-        actions = self.normalizer.unnormalize_actions(np.clip(x, -1.0, 1.0))
+        bounds = self.action_bounds()
+        denoise = lambda x_in, level: self.runtime.denoise(context, x_in, level)  # noqa: E731
+        x = run_plan(plan, denoise, noise, batch, bounds)
+        # Clip to the training range in normalized space (whatever the normalization mode),
+        # then map back and bound to what the spec accepts.
+        actions = self.normalizer.unnormalize_actions(np.clip(x, *bounds))
         actions = np.clip(actions, self.spec.action_low, self.spec.action_high)
         return Prediction(actions, n_steps, (time.perf_counter() - start) * 1e3)
 
