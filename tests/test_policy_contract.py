@@ -23,13 +23,14 @@ from tests.conftest import (
 )
 from xil_server.architectures import ARCHITECTURES
 from xil_server.backbones import BACKBONES
+from xil_server.checkpoint import FORMAT_VERSION, CheckpointError, CheckpointMeta
 from xil_server.config import PolicyConfig
 from xil_server.encoders import ENCODERS
 from xil_server.heads import HEADS
 from xil_server.normalization import Normalizer
 from xil_server.policy import Policy
-from xil_server.runtime.engine import load_engine
-from xil_server.samplers import StepRangeError
+from xil_server.runtime.engine import PolicyEngine, load_engine
+from xil_server.samplers import StepRangeError, ddpm_alphas_cumprod
 
 # One default-constructible config per registered member (type field only).
 BACKBONE_TYPES = [c.model_fields["type"].default for c in BACKBONES.config_types()]
@@ -246,3 +247,85 @@ def test_point_encoders_ignore_point_order() -> None:
         shuffled = dict(obs, pointcloud=obs["pointcloud"][:, :, torch.randperm(64)])
         (enc,) = policy.encoders
         torch.testing.assert_close(enc(obs), enc(shuffled), atol=1e-5, rtol=1e-5)
+
+
+# --------------------------------------------------------------------------- action clipping
+
+
+class OracleRuntime:
+    """Stands in for the network so the test isolates the engine's clipping: ``denoise``
+    returns what a perfect model of the normalized chunk ``x0`` (Ta, Da) predicts, for a BC
+    head (x0 itself) or an epsilon-DDPM head (the noise that makes x0 from x)."""
+
+    name = "oracle"
+
+    def __init__(self, x0: np.ndarray, abar: np.ndarray | None = None) -> None:
+        self.x0, self.abar = x0.astype(np.float64), abar
+
+    def encode(self, obs: dict[str, np.ndarray]) -> None:
+        return None
+
+    def denoise(self, context: None, x: np.ndarray, level: np.ndarray) -> np.ndarray:
+        if self.abar is None:
+            return np.broadcast_to(self.x0, x.shape).astype(np.float32)
+        ab = self.abar[np.round(level * len(self.abar)).astype(int)][:, None, None]
+        return ((x - np.sqrt(ab) * self.x0) / np.sqrt(1 - ab)).astype(np.float32)
+
+    def embed_language(self, ids: np.ndarray) -> np.ndarray:
+        raise AssertionError("no language encoder")
+
+
+def gaussian_action_engine(head: dict[str, object], x0_of) -> tuple[PolicyEngine, np.ndarray]:  # type: ignore[no-untyped-def]
+    """An engine over gaussian-normalized actions whose oracle predicts one training chunk
+    that reaches beyond one standard deviation; returns it and that chunk, raw (Ta, Da)."""
+    cfg = tiny_config(head=head, normalization={"actions": "gaussian"})
+    obs, actions = fake_data(SPEC, n=256)
+    normalizer = Normalizer.fit(obs, actions, cfg.normalization)
+    chunk = actions[:4]
+    z = normalizer.normalize_actions(chunk)
+    assert np.abs(z).max() > 1.5  # the case the min-max clip cut
+    meta = CheckpointMeta(format_version=FORMAT_VERSION, name="oracle", policy=cfg, spec=SPEC)
+    return PolicyEngine(x0_of(cfg, z), meta, normalizer), chunk
+
+
+@pytest.mark.parametrize("head", ["bc", "ddpm"])
+def test_gaussian_actions_are_not_cut_at_one_sigma(head: str) -> None:
+    """A model that predicts a training chunk gets that chunk back through the engine,
+    with DDPM's clip_sample on: both clips use the normalized training range."""
+    if head == "bc":
+        engine, chunk = gaussian_action_engine({"type": "bc"}, lambda cfg, z: OracleRuntime(z))
+    else:
+        ddpm = {"type": "ddpm", "train_timesteps": 16, "prediction": "epsilon", "clip_sample": 1.0}
+        engine, chunk = gaussian_action_engine(
+            ddpm, lambda cfg, z: OracleRuntime(z, ddpm_alphas_cumprod(cfg.head))
+        )
+    obs = observation(SPEC, (1, 2))
+    actions = engine.predict(obs, rngs=[np.random.default_rng(0)]).actions[0]
+    np.testing.assert_allclose(actions, chunk, atol=1e-5)
+
+
+def test_actions_beyond_the_training_range_are_clipped_to_it() -> None:
+    engine, _ = gaussian_action_engine({"type": "bc"}, lambda cfg, z: OracleRuntime(z * 0 + 10))
+    _, actions = fake_data(SPEC, n=256)
+    out = engine.predict(observation(SPEC, (1, 2)), rngs=[np.random.default_rng(0)]).actions
+    np.testing.assert_allclose(out[0], np.broadcast_to(actions.max(0), (4, 7)), atol=1e-6)
+
+
+def test_gaussian_model_without_stored_range_is_refused() -> None:
+    """Statistics saved before the range was stored cannot give a gaussian model's bound."""
+    engine, _ = gaussian_action_engine({"type": "bc"}, lambda cfg, z: OracleRuntime(z))
+    old = Normalizer(engine.normalizer.observations, engine.normalizer.actions)
+    with pytest.raises(CheckpointError, match=r"no action.min/action.max .* 'gaussian'"):
+        PolicyEngine(engine.runtime, engine.meta, old)
+
+
+def test_minmax_model_without_stored_range_clips_to_the_unit_box() -> None:
+    """Older min-max checkpoints keep exactly the bound they were served with: [-1, 1]."""
+    cfg = tiny_config(head={"type": "bc"})
+    obs, actions = fake_data(SPEC, n=256)
+    fitted = Normalizer.fit(obs, actions, cfg.normalization)
+    old = Normalizer(fitted.observations, fitted.actions)
+    meta = CheckpointMeta(format_version=FORMAT_VERSION, name="old", policy=cfg, spec=SPEC)
+    z = np.linspace(-3, 3, 28, dtype=np.float32).reshape(4, 7)
+    out = PolicyEngine(OracleRuntime(z), meta, old).predict(observation(SPEC, (1, 2))).actions
+    np.testing.assert_allclose(out[0], fitted.unnormalize_actions(np.clip(z, -1, 1)), atol=1e-6)
