@@ -316,3 +316,18 @@ def test_checkpoint_fitted_per_point_slot_loads_faithfully() -> None:
     out = back.normalize_observations({"cloud": cloud})["cloud"]
     np.testing.assert_allclose(out, per_slot, rtol=1e-4, atol=1e-5)
     assert back.action_range is None
+
+
+def test_per_channel_statistics_survive_a_safetensors_file(tmp_path: Path) -> None:
+    """Tiled statistics are a broadcast view at first; the file must hold their values in
+    C order (safetensors writes the raw buffer), read back equal to the fitted ones."""
+    obs = clouds()
+    fitted = fit_policy(point_policy(), obs)
+    file = tmp_path / "normalizer.safetensors"
+    save_file(fitted.to_tensors(), str(file))
+    back = Normalizer.from_tensors(load_file(str(file)), ["cloud", "pos"])
+    pooled = obs["cloud"].reshape(-1, 3).astype(np.float64)
+    np.testing.assert_allclose(back.observations["cloud"].shift[7], pooled.mean(0), rtol=1e-5)
+    np.testing.assert_array_equal(
+        back.normalize_observations(obs)["cloud"], fitted.normalize_observations(obs)["cloud"]
+    )

@@ -63,7 +63,9 @@ def _fit(data: np.ndarray, mode: str, pooled_axes: int = 0) -> Affine:
 
     def full(values: np.ndarray) -> np.ndarray:
         per = values.astype(np.float32).reshape(frame[pooled_axes:])
-        return np.array(np.broadcast_to(per, frame))  # a copy: writable, contiguous
+        # A C-ordered copy: np.array keeps the layout of a broadcast view (order "K"), which
+        # can be Fortran order, and safetensors writes the raw buffer as if it were C order.
+        return np.array(np.broadcast_to(per, frame), order="C")
 
     return Affine(full(shift), full(spread))
 
@@ -146,13 +148,14 @@ class Normalizer:
     # ------------------------------------------------------------------ persistence
 
     def to_tensors(self) -> dict[str, np.ndarray]:
+        """Flat, C-ordered arrays for safetensors (which stores the raw buffer)."""
         flat = {"action.shift": self.actions.shift, "action.scale": self.actions.scale}
         if self.action_range is not None:
             flat["action.min"], flat["action.max"] = self.action_range
         for key, aff in self.observations.items():
             flat[f"obs.{key}.shift"] = aff.shift
             flat[f"obs.{key}.scale"] = aff.scale
-        return flat
+        return {name: np.array(value, order="C") for name, value in flat.items()}
 
     @classmethod
     def from_tensors(cls, flat: Mapping[str, np.ndarray], float_keys: list[str]) -> Normalizer:
