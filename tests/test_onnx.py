@@ -14,14 +14,25 @@ import numpy as np
 import pytest
 
 from clients.client import PolicyClient, PolicyError
-from tests.conftest import ROOT, SPEC, VISION_SPEC, instructions, observation, write_model
+from tests.conftest import (
+    ROOT,
+    SPEC,
+    VISION_SPEC,
+    fake_data,
+    instructions,
+    observation,
+    write_model,
+)
 from tests.test_policy_contract import COMBOS, ENCODER_CASE_NAMES, combo, encoder_config
 from xil import tensors
 from xil.v1 import policy_pb2 as pb
 from xil.v1 import policy_pb2_grpc as pb_grpc
-from xil_server.checkpoint import CONFIG_FILE, read_json
-from xil_server.export.onnx import ExportError, export_model
-from xil_server.runtime.engine import load_engine
+from xil_server.checkpoint import CONFIG_FILE, load_checkpoint, read_json, save_checkpoint
+from xil_server.config import NormalizationConfig, PolicyConfig
+from xil_server.export.onnx import ExportError, export_model, parity
+from xil_server.normalization import Normalizer
+from xil_server.runtime.engine import PolicyEngine, load_engine
+from xil_server.runtime.onnx_runtime import OnnxRuntime
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.process import spawn_server
 from xil_server.serving.service import PolicyServer
@@ -39,26 +50,82 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
+def write_unsaturated_model(path: Path, cfg: PolicyConfig) -> Path:
+    """A model whose sample stays inside the clip box, so parity is measured where the clip
+    hides nothing: random weights with the output projection scaled to a tenth, and
+    gaussian-normalized actions from normal training data (normalized range about +-2.5,
+    which holds even RF's nearly-unchanged noise)."""
+    cfg = cfg.model_copy(update={"normalization": NormalizationConfig(actions="gaussian")})
+    ckpt = load_checkpoint(write_model(path, cfg))
+    weights = {
+        k: v * 0.1 if k.startswith("architecture.out.proj.") else v for k, v in ckpt.weights.items()
+    }
+    obs, actions = fake_data(SPEC, n=256)
+    actions = np.random.default_rng(0).normal(size=actions.shape).astype(np.float32)
+    normalizer = Normalizer.fit(obs, actions, cfg.normalization)
+    return save_checkpoint(path, ckpt.meta, weights, normalizer)
+
+
 @pytest.mark.parametrize(("backbone", "architecture", "head"), COMBOS)
 def test_export_parity_for_every_combination(
     tmp_path: Path, backbone: str, architecture: str, head: str
 ) -> None:
     cfg = combo(backbone, architecture, head)
-    model = write_model(tmp_path / "m", cfg)
+    model = write_unsaturated_model(tmp_path / "m", cfg)
     report = export_model(model, tmp_path / "onnx")
     exported = load_engine(tmp_path / "onnx")
     assert exported.runtime.name == "onnxruntime"
     edges = sorted({exported.steps.min, exported.steps.default, exported.steps.max})
-    assert set(report.max_abs_diff) == {f"steps_{n}" for n in edges}  # 1, default, max
-    assert max(report.max_abs_diff.values()) <= 1e-4
+    keys = {f"steps_{n}" for n in edges}  # 1, default, max
+    checked = report.parity
+    assert set(checked.actions) == set(checked.samples) == set(checked.saturated) == keys
+    # Raw network outputs and the sample before the clip agree, not only the clipped actions,
+    # and the clip cuts little: the comparison is not hidden behind saturated values.
+    assert checked.denoise <= 1e-4 and max(checked.samples.values()) <= 1e-4
+    assert max(checked.saturated.values()) < 0.05, checked.saturated
     torch_engine = load_engine(model)
     obs = observation(SPEC, (5, cfg.obs_history), seed=3)  # a batch size never exported
     for steps in edges:
-        a = torch_engine.predict(obs, steps, [np.random.default_rng(i) for i in range(5)])
-        b = exported.predict(obs, steps, [np.random.default_rng(i) for i in range(5)])
+        rngs = lambda: [np.random.default_rng(i) for i in range(5)]  # noqa: E731
+        a, b = torch_engine.sample(obs, steps, rngs()), exported.sample(obs, steps, rngs())
+        np.testing.assert_allclose(a, b, atol=1e-4)
+        a, b = torch_engine.predict(obs, steps, rngs()), exported.predict(obs, steps, rngs())
         np.testing.assert_allclose(a.actions, b.actions, atol=1e-4)
-    meta = read_json(tmp_path / "onnx" / CONFIG_FILE)
-    assert meta["export"]["opset"] == 17 and meta["export"]["tolerance"] == 1e-4
+    record = read_json(tmp_path / "onnx" / CONFIG_FILE)["export"]
+    assert record["opset"] == 17 and record["tolerance"] == 1e-4
+    assert record["sample_max_abs_diff"] == checked.samples
+    assert record["saturated"] == checked.saturated
+
+
+class OffWhereClipped:
+    """An onnxruntime runtime whose outputs are off by one wherever they lie beyond 1.5:
+    a BC model's sample is its output, so the final clip to about [-1, 1] hides it."""
+
+    def __init__(self, runtime: OnnxRuntime) -> None:
+        self.runtime, self.name = runtime, "onnxruntime"
+
+    def encode(self, obs):  # type: ignore[no-untyped-def]
+        return self.runtime.encode(obs)
+
+    def denoise(self, context, x: np.ndarray, level: np.ndarray) -> np.ndarray:  # type: ignore[no-untyped-def]
+        out = self.runtime.denoise(context, x, level)
+        return out + np.sign(out) * (np.abs(out) > 1.5)
+
+    def embed_language(self, ids: np.ndarray) -> np.ndarray:
+        return self.runtime.embed_language(ids)
+
+
+def test_parity_sees_differences_behind_the_clip(tmp_path: Path) -> None:
+    model = write_model(tmp_path / "m", combo("transformer", "decoder_only", "bc"))
+    export_model(model, tmp_path / "onnx")
+    torch_engine, onnx_engine = load_engine(model), load_engine(tmp_path / "onnx")
+    broken = PolicyEngine(
+        OffWhereClipped(onnx_engine.runtime), onnx_engine.meta, onnx_engine.normalizer
+    )
+    checked = parity(torch_engine, broken)
+    assert checked.actions["steps_1"] <= 1e-5  # the clipped actions cannot tell
+    assert checked.samples["steps_1"] > 0.9 and checked.denoise > 0.9
+    assert checked.saturated["steps_1"] > 0.1  # this model saturates, so the test means something
 
 
 @pytest.mark.parametrize("encoder", ENCODER_CASE_NAMES)

@@ -9,7 +9,10 @@ encode graph takes that embedding as one more input. Every graph has a dynamic b
 Before anything is written the exporter runs the torch and onnxruntime engines on the same
 observations and the same noise, at 1, the default and the maximum number of steps, and at a
 batch size other than the example's (dynamic axes can be frozen silently), with one
-instruction per row where the model takes instructions, and refuses above the tolerance.
+instruction per row where the model takes instructions. It compares the raw network
+outputs, the sample before the final clip and the actions (the clip hides any difference
+where it saturates), records the fraction of the sample the clip cuts, and refuses when any
+difference is above the tolerance.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from xil_server.policy import Policy
 from xil_server.runtime.engine import PolicyEngine, example_observations
 from xil_server.runtime.onnx_runtime import DENOISE_FILE, ENCODE_FILE, LANGUAGE_FILE, OnnxRuntime
 from xil_server.runtime.torch_runtime import TorchRuntime
+from xil_server.samplers import make_plan
 
 DEFAULT_OPSET = 17
 DEFAULT_TOLERANCE = 1e-4
@@ -125,20 +129,66 @@ def _export_graphs(policy: Policy, ckpt: Checkpoint, out: Path, opset: int) -> N
         )  # fmt: skip
 
 
-def parity(
-    torch_engine: PolicyEngine, onnx_engine: PolicyEngine, seed: int = 0
-) -> dict[str, float]:
-    """Max abs action difference for the same observations and noise, per step count."""
+def _denoise_diff(
+    torch_engine: PolicyEngine,
+    onnx_engine: PolicyEngine,
+    obs: dict[str, np.ndarray],
+    texts: list[str] | None,
+    seed: int,
+) -> float:
+    """Max abs difference of the raw network outputs, each runtime on its own context, at
+    every noise level of the finest plan, on inputs spread as that plan feeds them."""
+    contexts = [e.encode(obs, texts) for e in (torch_engine, onnx_engine)]
+    plan = make_plan(torch_engine.config.head, torch_engine.steps.max)
+    rng = np.random.default_rng(seed)
+    shape = (CHECK_BATCH, torch_engine.config.chunk, torch_engine.spec.action_dim)
+    worst = 0.0
+    for i in range(plan.steps):
+        x_in = rng.standard_normal(shape, dtype=np.float32)
+        level = np.full(CHECK_BATCH, plan.noise_level[i], np.float32)
+        a, b = (
+            e.runtime.denoise(c, x_in, level)
+            for e, c in zip((torch_engine, onnx_engine), contexts, strict=True)
+        )
+        worst = max(worst, float(np.max(np.abs(a - b))))
+    return worst
+
+
+@dataclass
+class Parity:
+    """Max abs differences, torch vs onnxruntime, keyed "steps_N" where per step count, and
+    the fraction of the torch sample the final clip cuts (a clip hides differences where it
+    saturates, so the sample before it and the raw network outputs are compared too)."""
+
+    actions: dict[str, float]
+    samples: dict[str, float]  # before the clip, normalized
+    denoise: float  # raw network outputs
+    saturated: dict[str, float]  # over the action dimensions with a nonzero range
+
+    def worst(self) -> float:
+        return max(self.denoise, *self.samples.values(), *self.actions.values())
+
+
+def parity(torch_engine: PolicyEngine, onnx_engine: PolicyEngine, seed: int = 0) -> Parity:
+    """Same observations and noise through both engines: raw network outputs, the sample
+    before the clip and the actions, at 1, the default and the maximum number of steps."""
     obs = example_observations(torch_engine.meta, torch_engine.normalizer, CHECK_BATCH, seed)
     language = torch_engine.config.language()
     texts = None if language is None else example_instructions(language, CHECK_BATCH)
-    steps = sorted({1, torch_engine.steps.default, torch_engine.steps.max})
-    result = {}
-    for n in steps:
+    low, high = torch_engine.action_bounds()
+    result = Parity({}, {}, _denoise_diff(torch_engine, onnx_engine, obs, texts, seed), {})
+    for n in sorted({1, torch_engine.steps.default, torch_engine.steps.max}):
         rngs = lambda: [np.random.default_rng(seed + b) for b in range(CHECK_BATCH)]  # noqa: E731
+        xa = torch_engine.sample(obs, n, rngs(), texts)
+        xb = onnx_engine.sample(obs, n, rngs(), texts)
         a = torch_engine.predict(obs, n, rngs(), texts).actions
         b = onnx_engine.predict(obs, n, rngs(), texts).actions
-        result[f"steps_{n}"] = float(np.max(np.abs(a - b)))
+        key = f"steps_{n}"
+        result.samples[key] = float(np.max(np.abs(xa - xb)))
+        result.actions[key] = float(np.max(np.abs(a - b)))
+        # Constant action dimensions (low == high) are all clip by design: not counted.
+        cut = ((xa < low) | (xa > high))[..., high > low]
+        result.saturated[key] = float(np.mean(cut)) if cut.size else 0.0
     return result
 
 
@@ -146,8 +196,9 @@ def parity(
 class ExportReport:
     out: Path
     opset: int
-    max_abs_diff: dict[str, float]
+    max_abs_diff: dict[str, float]  # actions, per step count
     tolerance: float
+    parity: Parity
 
 
 def export_model(
@@ -166,15 +217,18 @@ def export_model(
         shutil.copy(Path(model) / NORMALIZER_FILE, tmp / NORMALIZER_FILE)
         torch_engine = PolicyEngine(torch_runtime, ckpt.meta, ckpt.normalizer)
         onnx_engine = PolicyEngine(OnnxRuntime(tmp), ckpt.meta, ckpt.normalizer)
-        diffs = parity(torch_engine, onnx_engine)
-        worst = max(diffs.values())
-        if not worst <= tolerance:
+        checked = parity(torch_engine, onnx_engine)
+        if not checked.worst() <= tolerance:
             raise ExportError(
-                f"ONNX parity check failed: max abs action difference {worst:.3g} exceeds "
-                f"the tolerance {tolerance:g} ({diffs}); nothing was written to {out}"
+                f"ONNX parity check failed: max abs difference {checked.worst():.3g} exceeds "
+                f"the tolerance {tolerance:g} (actions {checked.actions}, samples before the "
+                f"clip {checked.samples}, network outputs {checked.denoise:.3g}); nothing was "
+                f"written to {out}"
             )
-        record = {"opset": opset, "tolerance": tolerance, "max_abs_diff": diffs,
-                  "source": str(model), "check_batch": CHECK_BATCH}  # fmt: skip
+        record = {"opset": opset, "tolerance": tolerance, "max_abs_diff": checked.actions,
+                  "sample_max_abs_diff": checked.samples, "denoise_max_abs_diff": checked.denoise,
+                  "saturated": checked.saturated, "source": str(model),
+                  "check_batch": CHECK_BATCH}  # fmt: skip
         meta = ckpt.meta.model_copy(update={"export": record})
         (tmp / CONFIG_FILE).write_text(meta.model_dump_json(indent=2) + "\n")
         publish_permissions(tmp)
@@ -184,4 +238,4 @@ def export_model(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return ExportReport(out, opset, diffs, tolerance)
+    return ExportReport(out, opset, checked.actions, tolerance, checked)

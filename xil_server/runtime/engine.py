@@ -91,6 +91,36 @@ class PolicyEngine:
     def config(self):
         return self.meta.policy
 
+    def encode(
+        self, obs: Mapping[str, np.ndarray], instructions: Sequence[str] | None = None
+    ) -> Any:
+        """Raw obs[key] (B, T, *frame) (+ one instruction per row) -> the runtime's context."""
+        batch = next(iter(obs.values())).shape[0]
+        normalized = self.normalizer.normalize_observations(obs)
+        if self.language is not None:
+            texts = list(instructions) if instructions is not None else [""] * batch
+            if len(texts) != batch:
+                raise ValueError(f"{len(texts)} instructions for a batch of {batch}")
+            normalized[LANGUAGE_KEY] = self.language(texts)
+        return self.runtime.encode(normalized)
+
+    def sample(
+        self,
+        obs: Mapping[str, np.ndarray],
+        steps: int,
+        rngs: Sequence[np.random.Generator],
+        instructions: Sequence[str] | None = None,
+    ) -> np.ndarray:
+        """The sampling plan's result before any clip: normalized chunks (B, Ta, Da)."""
+        batch = next(iter(obs.values())).shape[0]
+        if len(rngs) != batch:
+            raise ValueError(f"{len(rngs)} generators for a batch of {batch}")
+        context = self.encode(obs, instructions)
+        noise = request_noise(list(rngs), (self.config.chunk, self.spec.action_dim))
+        denoise = lambda x_in, level: self.runtime.denoise(context, x_in, level)  # noqa: E731
+        plan = make_plan(self.config.head, self.steps.check(steps))
+        return run_plan(plan, denoise, noise, batch, self.action_bounds())
+
     def predict(
         self,
         obs: Mapping[str, np.ndarray],
@@ -105,24 +135,11 @@ class PolicyEngine:
         generators = (
             list(rngs) if rngs is not None else [np.random.default_rng() for _ in range(batch)]
         )
-        if len(generators) != batch:
-            raise ValueError(f"{len(generators)} generators for a batch of {batch}")
         start = time.perf_counter()
-        plan = make_plan(self.config.head, n_steps)
-        normalized = self.normalizer.normalize_observations(obs)
-        if self.language is not None:
-            texts = list(instructions) if instructions is not None else [""] * batch
-            if len(texts) != batch:
-                raise ValueError(f"{len(texts)} instructions for a batch of {batch}")
-            normalized[LANGUAGE_KEY] = self.language(texts)
-        context = self.runtime.encode(normalized)
-        noise = request_noise(generators, (self.config.chunk, self.spec.action_dim))
-        bounds = self.action_bounds()
-        denoise = lambda x_in, level: self.runtime.denoise(context, x_in, level)  # noqa: E731
-        x = run_plan(plan, denoise, noise, batch, bounds)
+        x = self.sample(obs, n_steps, generators, instructions)
         # Clip to the training range in normalized space (whatever the normalization mode),
         # then map back and bound to what the spec accepts.
-        actions = self.normalizer.unnormalize_actions(np.clip(x, *bounds))
+        actions = self.normalizer.unnormalize_actions(np.clip(x, *self.action_bounds()))
         actions = np.clip(actions, self.spec.action_low, self.spec.action_high)
         return Prediction(actions, n_steps, (time.perf_counter() - start) * 1e3)
 
