@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
-from tests.conftest import SPEC, fake_data, tiny_config, write_model
+from tests.conftest import SPEC, fake_data, randomize, tiny_config, write_model
 from xil_server.checkpoint import (
     CONFIG_FILE,
     FORMAT_VERSION,
@@ -25,7 +25,9 @@ from xil_server.checkpoint import (
 )
 from xil_server.config import NormalizationConfig
 from xil_server.normalization import Normalizer
+from xil_server.policy import Policy
 from xil_server.runtime.engine import load_engine
+from xil_server.runtime.torch_runtime import TorchRuntime
 
 CHECKPOINT_FILES = {CONFIG_FILE, WEIGHTS_FILE, NORMALIZER_FILE}
 
@@ -114,14 +116,16 @@ def test_round_trip_meta_normalizer_weights(tmp_path: Path) -> None:
     assert ckpt.normalizer.observations["hinge"].shift.shape == ()
 
 
-def test_round_trip_real_policy_weights(model_dir: Path) -> None:
-    ckpt = load_checkpoint(model_dir)
-    on_disk = load_file(str(model_dir / WEIGHTS_FILE))
-    assert set(ckpt.weights) == set(on_disk) and ckpt.weights
-    for key, value in on_disk.items():
-        np.testing.assert_array_equal(ckpt.weights[key], value)
-    engine = load_engine(model_dir)
-    assert engine.config == small_config()
+def test_round_trip_real_policy_weights(tmp_path: Path) -> None:
+    """The served module holds the saved policy's tensors, each in its own parameter."""
+    policy = randomize(Policy(small_config(), SPEC), seed=4)
+    state = {k: v.detach().numpy().copy() for k, v in policy.state_dict().items()}
+    path = save_checkpoint(tmp_path / "m", meta_for("m"), state, fitted_normalizer())
+    served = TorchRuntime.from_checkpoint(load_checkpoint(path)).policy.state_dict()
+    assert set(served) == set(state) and state
+    for key, value in state.items():
+        np.testing.assert_array_equal(served[key].numpy(), value, err_msg=key)
+    assert load_engine(path).config == small_config()
 
 
 def test_directory_holds_exactly_three_files_no_pickle(model_dir: Path) -> None:

@@ -1,6 +1,7 @@
 """The same contract for every registered member of every axis: build from config, forward
-shapes, a few training steps reduce the loss, save -> load reproduces the actions, and every
-head samples at 1, 4 and 16 steps."""
+shapes, a few training steps reduce the loss, save -> load reproduces the in-memory model's
+actions, every head samples at 1, 4 and 16 steps, and the engine clips to the normalized
+training range whatever the normalization."""
 
 from __future__ import annotations
 
@@ -18,18 +19,20 @@ from tests.conftest import (
     fake_data,
     instructions,
     observation,
+    randomize,
     tiny_config,
     write_model,
 )
 from xil_server.architectures import ARCHITECTURES
 from xil_server.backbones import BACKBONES
-from xil_server.checkpoint import FORMAT_VERSION, CheckpointError, CheckpointMeta
-from xil_server.config import PolicyConfig
+from xil_server.checkpoint import FORMAT_VERSION, CheckpointError, CheckpointMeta, save_checkpoint
+from xil_server.config import PolicyConfig, PolicySpec
 from xil_server.encoders import ENCODERS
 from xil_server.heads import HEADS
 from xil_server.normalization import Normalizer
 from xil_server.policy import Policy
 from xil_server.runtime.engine import PolicyEngine, load_engine
+from xil_server.runtime.torch_runtime import TorchRuntime
 from xil_server.samplers import StepRangeError, ddpm_alphas_cumprod
 
 # One default-constructible config per registered member (type field only).
@@ -139,15 +142,30 @@ def assert_training_reduces_loss(
     assert mean_loss() < 0.8 * before
 
 
+def saved_and_in_memory(path: Path, cfg: PolicyConfig, spec: PolicySpec) -> tuple:  # type: ignore[type-arg]
+    """(the engine loaded from a saved directory, an engine on the very Policy and Normalizer
+    objects that were saved): save -> load must reproduce the in-memory model."""
+    policy = randomize(Policy(cfg, spec), 0)
+    obs, actions = fake_data(spec)
+    normalizer = Normalizer.fit(obs, actions, cfg.normalization, cfg.per_channel_keys())
+    meta = CheckpointMeta(format_version=FORMAT_VERSION, name="m", policy=cfg, spec=spec)
+    weights = {k: v.detach().numpy().copy() for k, v in policy.state_dict().items()}
+    save_checkpoint(path, meta, weights, normalizer)
+    return load_engine(path), PolicyEngine(TorchRuntime(policy), meta, normalizer)
+
+
 @pytest.mark.parametrize("encoder", ENCODER_CASE_NAMES)
-def test_encoder_save_load_reproduces_actions(tmp_path: Path, encoder: str) -> None:
+def test_encoder_save_load_reproduces_the_in_memory_actions(tmp_path: Path, encoder: str) -> None:
     cfg = encoder_config(encoder)
-    path = write_model(tmp_path / "m", cfg, VISION_SPEC)
+    loaded, in_memory = saved_and_in_memory(tmp_path / "m", cfg, VISION_SPEC)
     obs = observation(VISION_SPEC, (2, cfg.obs_history))
     texts = instructions(cfg, 2)
-    a = load_engine(path).predict(obs, 4, [np.random.default_rng(s) for s in (1, 2)], texts)
-    b = load_engine(path).predict(obs, 4, [np.random.default_rng(s) for s in (1, 2)], texts)
-    np.testing.assert_array_equal(a.actions, b.actions)
+    rngs = lambda: [np.random.default_rng(s) for s in (1, 2)]  # noqa: E731
+    a = loaded.predict(obs, 4, rngs(), texts).actions
+    np.testing.assert_array_equal(a, in_memory.predict(obs, 4, rngs(), texts).actions)
+    np.testing.assert_array_equal(
+        loaded.sample(obs, 4, rngs(), texts), in_memory.sample(obs, 4, rngs(), texts)
+    )
 
 
 @pytest.mark.parametrize(("backbone", "architecture", "head"), COMBOS)
@@ -176,23 +194,25 @@ def test_training_steps_reduce_loss(backbone: str, architecture: str, head: str)
 
 @pytest.mark.parametrize(("backbone", "architecture", "head"), COMBOS)
 @pytest.mark.parametrize("steps", [1, 4, 16])
-def test_save_load_reproduces_actions(
+def test_save_load_reproduces_the_in_memory_actions(
     tmp_path: Path, backbone: str, architecture: str, head: str, steps: int
 ) -> None:
     cfg = combo(backbone, architecture, head)
-    path = write_model(tmp_path / "m", cfg)
+    loaded, in_memory = saved_and_in_memory(tmp_path / "m", cfg, SPEC)
     obs = observation(SPEC, (2, cfg.obs_history))
-    engine = load_engine(path)
-    if steps > engine.steps.max:  # BC has exactly one step: more is refused, with the range
+    if steps > loaded.steps.max:  # BC has exactly one step: more is refused, with the range
         with pytest.raises(StepRangeError, match="1 to 1"):
-            engine.predict(obs, steps)
+            loaded.predict(obs, steps)
         return
-    first = load_engine(path).predict(obs, steps, [np.random.default_rng(s) for s in (1, 2)])
-    second = load_engine(path).predict(obs, steps, [np.random.default_rng(s) for s in (1, 2)])
+    rngs = lambda: [np.random.default_rng(s) for s in (1, 2)]  # noqa: E731
+    first = loaded.predict(obs, steps, rngs())
     assert first.actions.shape == (2, cfg.chunk, SPEC.action_dim)
     assert first.steps == steps
-    np.testing.assert_array_equal(first.actions, second.actions)
-    assert np.all(np.abs(first.actions) <= 1.0)
+    np.testing.assert_array_equal(first.actions, in_memory.predict(obs, steps, rngs()).actions)
+    # Before the clip too: where the clip saturates, equal actions would prove little.
+    np.testing.assert_array_equal(
+        loaded.sample(obs, steps, rngs()), in_memory.sample(obs, steps, rngs())
+    )
 
 
 def test_seeded_request_is_independent_of_its_batch(tiny_engine) -> None:  # type: ignore[no-untyped-def]

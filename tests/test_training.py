@@ -26,7 +26,8 @@ from training.dataset import DatasetError, DemoDataset
 from training.demos import record_demos
 from training.trainer import STATE_JSON, STATE_TENSORS, Hook, Trainer, latest_checkpoint
 from xil_server.checkpoint import CONFIG_FILE, NORMALIZER_FILE, WEIGHTS_FILE, load_checkpoint
-from xil_server.runtime.engine import load_engine
+from xil_server.runtime.engine import PolicyEngine, load_engine
+from xil_server.runtime.torch_runtime import TorchRuntime
 
 CHUNK = 4
 HISTORY = 2
@@ -249,14 +250,18 @@ def test_trainer_checkpoints(trained: tuple[Path, Trainer]) -> None:
         assert load_checkpoint(ckpt).meta.version == f"step-{int(name[5:])}"
         assert json.loads((ckpt / STATE_JSON).read_text())["step"] == int(name[5:])
     assert latest_checkpoint(out) == out / "checkpoints" / "step_000030"
-    # The final model is servable only: no optimizer state, and equal to the last EMA.
+    # The final model is servable only: no optimizer state, and holds the trainer's EMA
+    # weights (not the raw ones) as they were when training ended.
+    _, trainer = trained
     model = out / "model"
     assert {p.name for p in model.iterdir()} == {CONFIG_FILE, WEIGHTS_FILE, NORMALIZER_FILE}
     final = load_file(str(model / WEIGHTS_FILE))
-    last = load_file(str(out / "checkpoints" / "step_000030" / WEIGHTS_FILE))
-    assert set(final) == set(last)
-    for key in final:
-        np.testing.assert_array_equal(final[key], last[key])
+    ema = trainer.ema.model.state_dict()
+    assert set(final) == set(ema)
+    for key, value in ema.items():
+        np.testing.assert_array_equal(final[key], value.float().numpy(), err_msg=key)
+    raw = trainer.policy.state_dict()
+    assert any(not np.array_equal(final[k], v.float().numpy()) for k, v in raw.items())
 
 
 def test_trained_model_serves(trained: tuple[Path, Trainer]) -> None:
@@ -268,10 +273,11 @@ def test_trained_model_serves(trained: tuple[Path, Trainer]) -> None:
     pred = engine.predict(obs, rngs=[np.random.default_rng(0)])
     assert pred.actions.shape == (1, CHUNK, 7)
     assert pred.actions.dtype == np.float32
-    assert np.all(np.isfinite(pred.actions))
-    assert pred.actions.min() >= spec.action_low and pred.actions.max() <= spec.action_high
-    again = engine.predict(obs, rngs=[np.random.default_rng(0)])
-    np.testing.assert_array_equal(pred.actions, again.actions)
+    # What is served is the trainer's EMA policy with the trainer's statistics.
+    _, trainer = trained
+    in_memory = PolicyEngine(TorchRuntime(trainer.ema.model), engine.meta, trainer.normalizer)
+    expected = in_memory.predict(obs, rngs=[np.random.default_rng(0)])
+    np.testing.assert_array_equal(pred.actions, expected.actions)
 
 
 def test_provenance(trained: tuple[Path, Trainer], demos: Path) -> None:
