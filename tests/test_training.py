@@ -508,3 +508,34 @@ def test_match_parameters_sizes_the_backbone_like_the_transformer(
     # What a run saves (train_config.json) loads back to the same config.
     again = load_train_config(json.loads(cfg.model_dump_json()), [])
     assert again == cfg
+
+
+def test_point_cloud_statistics_are_per_channel_in_the_saved_model(
+    demos: Path, tmp_path: Path
+) -> None:
+    """The trainer fits a point-cloud key per channel over its points (dp3 reads it), and
+    the saved model serves those statistics, equal to the trainer's in memory."""
+    import shutil
+
+    data = tmp_path / "demos.hdf5"
+    shutil.copy(demos, data)
+    rng = np.random.default_rng(0)
+    with h5py.File(data, "a") as f:
+        for demo in f["data"].values():
+            n = len(demo["actions"])
+            cloud = rng.normal(size=(n, 16, 3)) * [0.1, 0.5, 2.0] + [1.0, -3.0, 0.5]
+            demo["obs"].create_dataset("cloud", data=cloud.astype(np.float32))
+        clouds = np.concatenate([d["obs"]["cloud"][:] for d in f["data"].values()])
+    cfg = train_config(data, steps=1, checkpoint_every=1, log_every=1)
+    encoders = [{"type": "dp3", "key": "cloud"}, {"type": "state", "keys": ["robot0_eef_pos"]}]
+    cfg = cfg.model_copy(
+        update={
+            "policy": cfg.policy.model_validate({**cfg.policy.model_dump(), "encoders": encoders})
+        }
+    )
+    trainer = Trainer(cfg, tmp_path / "run")
+    served = load_engine(trainer.fit(progress=False)).normalizer.observations["cloud"]
+    pooled = clouds.reshape(-1, 3).astype(np.float64)
+    np.testing.assert_allclose(served.shift, np.broadcast_to(pooled.mean(0), (16, 3)), rtol=1e-5)
+    np.testing.assert_allclose(served.scale, np.broadcast_to(pooled.std(0), (16, 3)), rtol=1e-4)
+    np.testing.assert_array_equal(served.shift, trainer.normalizer.observations["cloud"].shift)
