@@ -26,7 +26,8 @@ from training.dataset import DatasetError, DemoDataset
 from training.demos import record_demos
 from training.trainer import STATE_JSON, STATE_TENSORS, Hook, Trainer, latest_checkpoint
 from xil_server.checkpoint import CONFIG_FILE, NORMALIZER_FILE, WEIGHTS_FILE, load_checkpoint
-from xil_server.runtime.engine import load_engine
+from xil_server.runtime.engine import PolicyEngine, load_engine
+from xil_server.runtime.torch_runtime import TorchRuntime
 
 CHUNK = 4
 HISTORY = 2
@@ -249,14 +250,18 @@ def test_trainer_checkpoints(trained: tuple[Path, Trainer]) -> None:
         assert load_checkpoint(ckpt).meta.version == f"step-{int(name[5:])}"
         assert json.loads((ckpt / STATE_JSON).read_text())["step"] == int(name[5:])
     assert latest_checkpoint(out) == out / "checkpoints" / "step_000030"
-    # The final model is servable only: no optimizer state, and equal to the last EMA.
+    # The final model is servable only: no optimizer state, and holds the trainer's EMA
+    # weights (not the raw ones) as they were when training ended.
+    _, trainer = trained
     model = out / "model"
     assert {p.name for p in model.iterdir()} == {CONFIG_FILE, WEIGHTS_FILE, NORMALIZER_FILE}
     final = load_file(str(model / WEIGHTS_FILE))
-    last = load_file(str(out / "checkpoints" / "step_000030" / WEIGHTS_FILE))
-    assert set(final) == set(last)
-    for key in final:
-        np.testing.assert_array_equal(final[key], last[key])
+    ema = trainer.ema.model.state_dict()
+    assert set(final) == set(ema)
+    for key, value in ema.items():
+        np.testing.assert_array_equal(final[key], value.float().numpy(), err_msg=key)
+    raw = trainer.policy.state_dict()
+    assert any(not np.array_equal(final[k], v.float().numpy()) for k, v in raw.items())
 
 
 def test_trained_model_serves(trained: tuple[Path, Trainer]) -> None:
@@ -268,10 +273,11 @@ def test_trained_model_serves(trained: tuple[Path, Trainer]) -> None:
     pred = engine.predict(obs, rngs=[np.random.default_rng(0)])
     assert pred.actions.shape == (1, CHUNK, 7)
     assert pred.actions.dtype == np.float32
-    assert np.all(np.isfinite(pred.actions))
-    assert pred.actions.min() >= spec.action_low and pred.actions.max() <= spec.action_high
-    again = engine.predict(obs, rngs=[np.random.default_rng(0)])
-    np.testing.assert_array_equal(pred.actions, again.actions)
+    # What is served is the trainer's EMA policy with the trainer's statistics.
+    _, trainer = trained
+    in_memory = PolicyEngine(TorchRuntime(trainer.ema.model), engine.meta, trainer.normalizer)
+    expected = in_memory.predict(obs, rngs=[np.random.default_rng(0)])
+    np.testing.assert_array_equal(pred.actions, expected.actions)
 
 
 def test_provenance(trained: tuple[Path, Trainer], demos: Path) -> None:
@@ -502,3 +508,34 @@ def test_match_parameters_sizes_the_backbone_like_the_transformer(
     # What a run saves (train_config.json) loads back to the same config.
     again = load_train_config(json.loads(cfg.model_dump_json()), [])
     assert again == cfg
+
+
+def test_point_cloud_statistics_are_per_channel_in_the_saved_model(
+    demos: Path, tmp_path: Path
+) -> None:
+    """The trainer fits a point-cloud key per channel over its points (dp3 reads it), and
+    the saved model serves those statistics, equal to the trainer's in memory."""
+    import shutil
+
+    data = tmp_path / "demos.hdf5"
+    shutil.copy(demos, data)
+    rng = np.random.default_rng(0)
+    with h5py.File(data, "a") as f:
+        for demo in f["data"].values():
+            n = len(demo["actions"])
+            cloud = rng.normal(size=(n, 16, 3)) * [0.1, 0.5, 2.0] + [1.0, -3.0, 0.5]
+            demo["obs"].create_dataset("cloud", data=cloud.astype(np.float32))
+        clouds = np.concatenate([d["obs"]["cloud"][:] for d in f["data"].values()])
+    cfg = train_config(data, steps=1, checkpoint_every=1, log_every=1)
+    encoders = [{"type": "dp3", "key": "cloud"}, {"type": "state", "keys": ["robot0_eef_pos"]}]
+    cfg = cfg.model_copy(
+        update={
+            "policy": cfg.policy.model_validate({**cfg.policy.model_dump(), "encoders": encoders})
+        }
+    )
+    trainer = Trainer(cfg, tmp_path / "run")
+    served = load_engine(trainer.fit(progress=False)).normalizer.observations["cloud"]
+    pooled = clouds.reshape(-1, 3).astype(np.float64)
+    np.testing.assert_allclose(served.shift, np.broadcast_to(pooled.mean(0), (16, 3)), rtol=1e-5)
+    np.testing.assert_allclose(served.scale, np.broadcast_to(pooled.std(0), (16, 3)), rtol=1e-4)
+    np.testing.assert_array_equal(served.shift, trainer.normalizer.observations["cloud"].shift)

@@ -60,6 +60,7 @@ class PolicyEngine:
         self.meta = meta
         self.normalizer = normalizer
         self.steps = step_range(meta.policy.head)
+        self.action_bounds()  # a model whose clip bound is unknown fails at load
         language = meta.policy.language()
         # Embeddings depend only on the instruction: computed once per distinct one.
         self.language = (
@@ -74,6 +75,14 @@ class PolicyEngine:
         if self.language is not None:
             self.language.check(instruction)
 
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The normalized training range of the actions, (low (Da,), high (Da,)): sampled
+        actions are clipped to it (and DDPM's x0 to it, widened by clip_sample)."""
+        try:
+            return self.normalizer.action_bounds(self.config.normalization.actions)
+        except ValueError as err:
+            raise CheckpointError(f"model {self.meta.name!r}: {err}") from None
+
     @property
     def spec(self):
         return self.meta.spec
@@ -81,6 +90,36 @@ class PolicyEngine:
     @property
     def config(self):
         return self.meta.policy
+
+    def encode(
+        self, obs: Mapping[str, np.ndarray], instructions: Sequence[str] | None = None
+    ) -> Any:
+        """Raw obs[key] (B, T, *frame) (+ one instruction per row) -> the runtime's context."""
+        batch = next(iter(obs.values())).shape[0]
+        normalized = self.normalizer.normalize_observations(obs)
+        if self.language is not None:
+            texts = list(instructions) if instructions is not None else [""] * batch
+            if len(texts) != batch:
+                raise ValueError(f"{len(texts)} instructions for a batch of {batch}")
+            normalized[LANGUAGE_KEY] = self.language(texts)
+        return self.runtime.encode(normalized)
+
+    def sample(
+        self,
+        obs: Mapping[str, np.ndarray],
+        steps: int,
+        rngs: Sequence[np.random.Generator],
+        instructions: Sequence[str] | None = None,
+    ) -> np.ndarray:
+        """The sampling plan's result before any clip: normalized chunks (B, Ta, Da)."""
+        batch = next(iter(obs.values())).shape[0]
+        if len(rngs) != batch:
+            raise ValueError(f"{len(rngs)} generators for a batch of {batch}")
+        context = self.encode(obs, instructions)
+        noise = request_noise(list(rngs), (self.config.chunk, self.spec.action_dim))
+        denoise = lambda x_in, level: self.runtime.denoise(context, x_in, level)  # noqa: E731
+        plan = make_plan(self.config.head, self.steps.check(steps))
+        return run_plan(plan, denoise, noise, batch, self.action_bounds())
 
     def predict(
         self,
@@ -96,23 +135,11 @@ class PolicyEngine:
         generators = (
             list(rngs) if rngs is not None else [np.random.default_rng() for _ in range(batch)]
         )
-        if len(generators) != batch:
-            raise ValueError(f"{len(generators)} generators for a batch of {batch}")
         start = time.perf_counter()
-        plan = make_plan(self.config.head, n_steps)
-        normalized = self.normalizer.normalize_observations(obs)
-        if self.language is not None:
-            texts = list(instructions) if instructions is not None else [""] * batch
-            if len(texts) != batch:
-                raise ValueError(f"{len(texts)} instructions for a batch of {batch}")
-            normalized[LANGUAGE_KEY] = self.language(texts)
-        context = self.runtime.encode(normalized)
-        noise = request_noise(generators, (self.config.chunk, self.spec.action_dim))
-        x = run_plan(
-            plan, lambda x_in, level: self.runtime.denoise(context, x_in, level), noise, batch
-        )
-        # The model works in [-1, 1] (min-max) space; clip there, then map back and bound.
-        actions = self.normalizer.unnormalize_actions(np.clip(x, -1.0, 1.0))
+        x = self.sample(obs, n_steps, generators, instructions)
+        # Clip to the training range in normalized space (whatever the normalization mode),
+        # then map back and bound to what the spec accepts.
+        actions = self.normalizer.unnormalize_actions(np.clip(x, *self.action_bounds()))
         actions = np.clip(actions, self.spec.action_low, self.spec.action_high)
         return Prediction(actions, n_steps, (time.perf_counter() - start) * 1e3)
 
