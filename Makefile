@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 PORT ?= 50051
 EPISODES ?= 20
 
-.PHONY: install demo test lint pytest proto bench clean
+.PHONY: install libero demo test lint pytest proto bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,12 +17,27 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# The LIBERO environment: robosuite 1.4.0 (LIBERO's) cannot live beside the main venv's 1.5.2,
+# so the LIBERO client runs in its own venv and talks to `xil serve` over gRPC. Every version
+# is pinned in clients/libero/requirements.txt; the .pth puts this checkout (clients/, xil/) on
+# its path without installing the project's server side there.
+LIBERO_VENV ?= .venv-libero
+LIBERO_STAMP := $(LIBERO_VENV)/.installed
+
+$(LIBERO_STAMP): clients/libero/requirements.txt
+	$(PYTHON) -m venv $(LIBERO_VENV)
+	$(LIBERO_VENV)/bin/python -m pip install -q -r clients/libero/requirements.txt
+	$(LIBERO_VENV)/bin/python -c "import site; print('$(CURDIR)', file=open(site.getsitepackages()[0] + '/xil-checkout.pth', 'w'))"
+	touch $@
+
+libero: $(LIBERO_STAMP)
+
 demo: install
 	$(PY) scripts/demo.py --port $(PORT) --episodes $(EPISODES)
 
 test: lint pytest
 
-pytest: install
+pytest: install libero
 	$(PY) -m pytest -q
 
 lint: install
@@ -42,4 +57,4 @@ bench: install
 	$(PY) -m benchmarks.render
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(LIBERO_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -6,7 +6,9 @@ import argparse
 import json
 import logging
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 
 def _demos(args: argparse.Namespace) -> int:
@@ -142,32 +144,79 @@ def _connection(args: argparse.Namespace) -> dict[str, str | None]:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    if args.suite:
+        return _eval_suite(args)
     from clients.sim.evaluate import EvalConfig, evaluate, print_summary
-    from xil_cli.record import git_commit
 
     cfg = EvalConfig(
-        **_connection(args),
-        server=args.server,
+        **_run_options(args),
         task=args.task,
         episodes=args.episodes,
         seed_start=args.seed_start,
-        denoising_steps=args.denoising_steps,
-        execute=args.execute,
-        horizon=args.horizon,
-        model=args.model_name,
-        workers=args.workers,
+        horizon=args.horizon or 200,
         instruction=args.instruction,
         pointcloud_cameras=[c.strip() for c in args.pointcloud_cameras.split(",") if c.strip()]
         or None,
     )
     report = evaluate(cfg, progress=not args.quiet)
+    _finish_report(args, report, print_summary)
+    return 0
+
+
+def _run_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The fields every evaluation shares (clients.sim.runner.RunOptions)."""
+    return {
+        **_connection(args),
+        "server": args.server,
+        "model": args.model_name,
+        "denoising_steps": args.denoising_steps,
+        "execute": args.execute,
+        "workers": args.workers,
+    }
+
+
+def _finish_report(
+    args: argparse.Namespace, report: dict[str, Any], show: Callable[[dict[str, Any]], None]
+) -> None:
+    from xil_cli.record import git_commit
+
     report["command"] = _command_line(args)
     report["git_commit"] = git_commit()
-    print_summary(report)
+    show(report)
     if args.report:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
         Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
         print(f"report -> {args.report}")
+
+
+# LIBERO runs on robosuite 1.4.0 in its own venv (`make libero`); `xil eval --suite` from
+# another environment runs the same command there.
+LIBERO_PYTHON = Path(__file__).resolve().parents[1] / ".venv-libero" / "bin" / "python"
+
+
+def _eval_suite(args: argparse.Namespace) -> int:
+    import importlib.util
+    import os
+    import subprocess
+
+    if importlib.util.find_spec("libero") is None:
+        python = Path(os.environ.get("XIL_LIBERO_PYTHON", LIBERO_PYTHON))
+        if not python.exists():
+            raise ValueError(
+                f"LIBERO is not installed here and {python} does not exist: run `make libero`"
+            )
+        return subprocess.run([str(python), "-m", "xil_cli", *args.argv]).returncode
+    from clients.libero.evaluate import SuiteConfig, evaluate_suite, print_suite_summary
+
+    cfg = SuiteConfig(
+        **_run_options(args),
+        suite=args.suite,
+        tasks=args.tasks,
+        init_states=args.init_states,
+        horizon=args.horizon,
+    )
+    report = evaluate_suite(cfg, progress=not args.quiet)
+    _finish_report(args, report, print_suite_summary)
     return 0
 
 
@@ -336,16 +385,33 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=_serve)
 
-    p = sub.add_parser("eval", help="evaluate a served policy in robosuite")
+    p = sub.add_parser("eval", help="evaluate a served policy in robosuite or on a LIBERO suite")
     p.add_argument("--server", default="127.0.0.1:50051")
-    p.add_argument("--task", default="Lift")
+    p.add_argument("--task", default="Lift", help="robosuite task (without --suite)")
+    p.add_argument(
+        "--suite",
+        default="",
+        help="a LIBERO suite: libero_object, libero_spatial, libero_goal or libero_10 "
+        "(runs in .venv-libero; docs/libero.md)",
+    )
+    p.add_argument("--tasks", default="", help="--suite: task indices, e.g. 0,3-5 (default all)")
+    p.add_argument(
+        "--init-states",
+        default="",
+        help="--suite: official init states per task, e.g. 0-9 (default all 50)",
+    )
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed-start", type=int, default=100_000)
     p.add_argument("--denoising-steps", type=int, default=None)
     p.add_argument(
         "--execute", type=int, default=None, help="actions executed per chunk (default: all)"
     )
-    p.add_argument("--horizon", type=int, default=200)
+    p.add_argument(
+        "--horizon",
+        type=int,
+        default=None,
+        help="steps per episode (default 200; --suite: the suite's, e.g. 280 for libero_object)",
+    )
     p.add_argument("--model-name", default="", help="model to ask the server for")
     p.add_argument("--report", type=Path, default=None, help="write the JSON report here")
     p.add_argument(

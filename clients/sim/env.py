@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import copy
 import json
-import logging
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -30,20 +29,11 @@ import numpy as np
 # clients/sim/__init__.py has chosen MUJOCO_GL (egl unless the user set one) by now.
 from clients.sim.pointcloud import OBS_KEY as POINTCLOUD_KEY
 from clients.sim.pointcloud import PointCloudBuilder, PointCloudConfig
-from clients.sim.rendering import apply_fast_rendering, gl_unavailable_reason
+from clients.sim.rendering import apply_fast_rendering, gl_unavailable_reason, import_robosuite
 
-# robosuite logs a page of warnings at import and at every env construction (missing private
-# macros, controller parts a Panda does not have); keep errors only.
-logging.disable(logging.WARNING)
-try:
-    import robosuite
-    from robosuite import macros as rs_macros
-    from robosuite.utils.observables import Observable, sensor
-finally:
-    logging.disable(logging.NOTSET)
-_rs_log = logging.getLogger("robosuite_logs")
-_rs_log.setLevel(logging.ERROR)
-_rs_log.propagate = False
+robosuite = import_robosuite()  # errors only in its log
+from robosuite import macros as rs_macros  # noqa: E402
+from robosuite.utils.observables import Observable, sensor  # noqa: E402
 
 # Arm controller shared by all tasks: OSC_POSE, delta actions in the base frame,
 # 7-d action in [-1, 1] (+-1 = +-0.05 m, +-0.5 rad), gripper -1 open, +1 close.

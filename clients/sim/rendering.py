@@ -59,6 +59,23 @@ def configure_gl(default: str = DEFAULT_GL) -> str:
     return backend
 
 
+def import_robosuite() -> Any:
+    """``import robosuite`` without the page of warnings it logs at import and at every env
+    construction (missing private macros, controller parts a Panda does not have): errors
+    only. Works for robosuite 1.5.2 (main venv) and 1.4.0 (LIBERO's venv)."""
+    import logging
+
+    logging.disable(logging.WARNING)
+    try:
+        import robosuite
+    finally:
+        logging.disable(logging.NOTSET)
+    log = logging.getLogger("robosuite_logs")
+    log.setLevel(logging.ERROR)
+    log.propagate = False
+    return robosuite
+
+
 def gl_backend() -> str:
     return os.environ.get("MUJOCO_GL", "")
 

@@ -1,0 +1,229 @@
+"""Evaluate a served policy on a LIBERO suite (``xil eval --suite``), with the runner the
+robosuite client uses (``clients.sim.runner``): same sessions, chunk execution, workers and
+report, plus a per-task table and the suite average.
+
+Each episode starts from one of the task's official init states (all 50 by default, as the
+benchmark prescribes), lets the objects settle for ``SETTLE_STEPS`` zero actions, sends the
+task's language instruction with the session's Reset, and runs for the suite's horizon or until
+LIBERO's success check holds. The session seed of task i, init state j is ``1000 * i + j``, so
+a sampling head draws the same noise for the same episode in every run.
+
+Before the first episode the served model's observations (``GetPolicyInfo``) are checked
+against what every selected task produces: a model asking for a key the suite cannot produce
+is refused with the keys named. Cameras are rendered at the sizes the model declares.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from clients.libero import suite as ls
+from clients.sim.runner import (
+    Episode,
+    RunOptions,
+    model_report,
+    per_episode,
+    print_summary,
+    run_episodes,
+    summarize,
+)
+
+
+@dataclass
+class SuiteConfig(RunOptions):
+    suite: str = "libero_object"
+    tasks: str = ""  # e.g. "0,3-5"; "" = every task of the suite
+    init_states: str = ""  # e.g. "0-9"; "" = all official init states
+    horizon: int | None = None  # None: the suite's (ls.HORIZONS)
+
+    def task_list(self) -> list[ls.Task]:
+        ls.check_suite(self.suite)
+        n = ls.num_tasks(self.suite)
+        indices = ls.parse_ranges(self.tasks, n, "--tasks") if self.tasks else list(range(n))
+        return [ls.task(self.suite, i) for i in indices]
+
+    def episode_list(self, tasks: list[ls.Task]) -> list[Episode]:
+        horizon = self.horizon or ls.HORIZONS[self.suite]
+        episodes = []
+        for task in tasks:
+            count = len(task.init_states())
+            states = (
+                ls.parse_ranges(self.init_states, count, "--init-states")
+                if self.init_states
+                else range(count)
+            )
+            episodes += [
+                Episode(
+                    seed=1000 * task.index + j,
+                    horizon=horizon,
+                    instruction=task.instruction,
+                    task=str(task.index),
+                    init_state=j,
+                )
+                for j in states
+            ]
+        return episodes
+
+
+@dataclass(frozen=True)
+class Observations:
+    """What the environments must produce for the served model."""
+
+    keys: tuple[str, ...]
+    cameras: tuple[str, ...]
+    sizes: tuple[tuple[int, int], ...]  # (height, width) per camera
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "keys": list(self.keys),
+            "cameras": list(self.cameras),
+            "image_sizes": {c: list(s) for c, s in zip(self.cameras, self.sizes, strict=True)},
+        }
+
+
+def observations_for(info: Any, suite: str, tasks: list[ls.Task]) -> Observations:
+    """Refuse a model the selected tasks cannot serve (``info``: a PolicyInfo), naming the
+    keys; else the cameras and sizes to render."""
+    if info.action_dim != ls.ACTION_DIM:
+        raise ValueError(
+            f"the served model acts in {info.action_dim} dims; LIBERO's controller takes "
+            f"{ls.ACTION_DIM} (OSC_POSE deltas + gripper)"
+        )
+    allowed = {suite, *(t.name for t in tasks)}
+    if info.metadata.get("task") and info.metadata["task"] not in allowed:
+        raise ValueError(f"the served model was trained on {info.metadata['task']!r}, not {suite}")
+    names = [spec.name for spec in info.observations]
+    for task in tasks:
+        missing = [n for n in names if n not in task.observation_keys()]
+        if missing:
+            raise ValueError(
+                f"the served model asks for observations that {suite} task {task.index} "
+                f"({task.name}) cannot produce: {', '.join(missing)}; it produces: "
+                f"{', '.join(sorted(task.observation_keys()))}"
+            )
+    cameras, sizes = [], []
+    for spec in info.observations:
+        if spec.name.endswith(ls.IMAGE_SUFFIX):
+            if len(spec.shape) != 3 or spec.shape[2] != 3:
+                raise ValueError(
+                    f"observation {spec.name!r}: shape {tuple(spec.shape)}, (H, W, 3) expected"
+                )
+            cameras.append(spec.name.removesuffix(ls.IMAGE_SUFFIX))
+            sizes.append((int(spec.shape[0]), int(spec.shape[1])))
+    return Observations(tuple(names), tuple(cameras), tuple(sizes))
+
+
+@dataclass
+class _TaskEnv:
+    env: Any
+    states: np.ndarray  # the task's official init states
+
+
+@dataclass(frozen=True)
+class LiberoSim:
+    """The runner's Simulator for a LIBERO suite: one environment per task, each episode
+    reset to its official init state."""
+
+    suite: str
+    observations: Observations
+    horizon: int
+
+    def make(self, task: str) -> _TaskEnv:
+        spec = ls.task(self.suite, int(task))
+        obs = self.observations
+        env = ls.make_env(spec, obs.cameras, obs.sizes, self.horizon)
+        env.seed(0)  # as LIBERO's evaluation does; the init state fixes the scene anyway
+        return _TaskEnv(env, spec.init_states())
+
+    def reset(self, env: _TaskEnv, episode: Episode) -> dict[str, np.ndarray]:
+        assert episode.init_state is not None
+        env.env.reset()
+        obs = env.env.set_init_state(env.states[episode.init_state])
+        for _ in range(ls.SETTLE_STEPS):
+            obs = env.env.step(np.zeros(ls.ACTION_DIM))[0]
+        return ls.upright(obs)
+
+    def step(self, env: _TaskEnv, action: np.ndarray) -> dict[str, np.ndarray]:
+        return ls.upright(env.env.step(action)[0])
+
+    def success(self, env: _TaskEnv) -> bool:
+        return bool(env.env.check_success())
+
+    def close(self, env: _TaskEnv) -> None:
+        env.env.close()
+
+
+def per_task(tasks: list[ls.Task], episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per task: its statistics (``clients.sim.runner.summarize``)."""
+    rows = []
+    for task in tasks:
+        mine = [e for e in episodes if e["task"] == str(task.index)]
+        rows.append(
+            {"task": task.index, "name": task.name, "instruction": task.instruction}
+            | summarize(mine)
+        )
+    return rows
+
+
+def evaluate_suite(cfg: SuiteConfig, progress: bool = True) -> dict[str, Any]:
+    start = time.perf_counter()
+    tasks = cfg.task_list()
+    episodes = cfg.episode_list(tasks)
+    with cfg.client() as client:
+        client.wait_ready()
+        info = client.info
+        observations = observations_for(info, cfg.suite, tasks)
+        horizon = cfg.horizon or ls.HORIZONS[cfg.suite]
+        sim = LiberoSim(cfg.suite, observations, horizon)
+        results = run_episodes(client, sim, episodes, cfg, progress)
+    rows = per_task(tasks, results)
+    for result in results:
+        result["task"] = int(result["task"])  # the runner's task key is a string
+    return {
+        **summarize(results),
+        "suite": cfg.suite,
+        "suite_average": float(np.mean([r["success_rate"] for r in rows])),
+        "horizon": horizon,
+        "per_task": rows,
+        "denoising_steps": cfg.denoising_steps or info.default_denoising_steps,
+        "model": model_report(info),
+        "observations": observations.to_dict(),
+        "config": cfg.to_report(),
+        "seconds": time.perf_counter() - start,
+        "per_episode": per_episode(results),
+    }
+
+
+def task_table(report: dict[str, Any]) -> list[str]:
+    """The per-task table as Markdown, then the suite average, the way the paper's read."""
+    lines = [
+        "| task | instruction | success | 95 % CI | mean length | latency p50 ms |",
+        "| ---: | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for row in report["per_task"]:
+        low, high = row["success_ci95"]
+        lines.append(
+            f"| {row['task']} | {row['instruction']} | {100 * row['success_rate']:.1f} % "
+            f"({row['successes']}/{row['episodes']}) | {100 * low:.1f}-{100 * high:.1f} % | "
+            f"{row['mean_episode_length']:.1f} | {row['latency_ms']['p50']:.2f} |"
+        )
+    lines.append(
+        f"| | **{report['suite']} average** | {100 * report['suite_average']:.1f} % | | | |"
+    )
+    return lines
+
+
+def print_suite_summary(report: dict[str, Any]) -> None:
+    print_summary(
+        report,
+        [
+            ("suite", f"{report['suite']} (horizon {report['horizon']})"),
+            ("episodes", str(report["episodes"])),
+        ],
+        [("suite average", f"{100 * report['suite_average']:.1f} % (mean over tasks)")],
+    )
+    print("\n".join(task_table(report)))

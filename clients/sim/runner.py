@@ -1,0 +1,305 @@
+"""The evaluation runner both simulator clients share (robosuite: ``clients.sim.evaluate``,
+LIBERO: ``clients.libero.evaluate``): episodes over ``StreamActions``, chunk execution, worker
+processes and the report's statistics. It imports no simulator: a ``Simulator`` supplies the
+environments.
+
+An ``Episode`` is one session: the environment's reset (a seed, or a LIBERO init state), the
+instruction sent with the session's Reset, and the horizon. Episodes of one ``task`` share an
+environment; a worker keeps the environment of the task it ran last and builds another only
+when the task changes (LIBERO builds one per task, seconds each).
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+import sys
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from multiprocessing.util import Finalize
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from clients.client import PolicyClient
+
+
+@dataclass
+class RunOptions:
+    """What every evaluation sets, whichever simulator: the server and model, how chunks
+    execute, the workers, and how to reach a secured server."""
+
+    server: str = "127.0.0.1:50051"
+    model: str = ""
+    denoising_steps: int | None = None
+    execute: int | None = None  # actions executed per chunk; None = the whole chunk
+    workers: int = 1  # episodes in parallel processes
+    # How to reach a secured server (PolicyClient's arguments): a bearer token, the PEM CA of
+    # the server's certificate (TLS) and a client certificate and key (mutual TLS).
+    token: str | None = None
+    tls_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+
+    def client(self) -> PolicyClient:
+        """A client for the evaluated model on the configured server."""
+        return PolicyClient(
+            self.server,
+            model=self.model,
+            token=self.token,
+            tls_ca=Path(self.tls_ca) if self.tls_ca else None,
+            tls_cert=Path(self.tls_cert) if self.tls_cert else None,
+            tls_key=Path(self.tls_key) if self.tls_key else None,
+        )
+
+    def to_report(self) -> dict[str, Any]:
+        """The config as the report records it: a token is a secret, so only whether one was
+        used."""
+        out = asdict(self)
+        out["token"] = "<set>" if self.token else None
+        return out
+
+
+@dataclass(frozen=True)
+class Episode:
+    seed: int  # the session's seed (and robosuite's reset seed)
+    horizon: int  # control steps at most
+    instruction: str = ""  # sent with the session's Reset; models without language ignore it
+    task: str = ""  # episodes of one task share an environment
+    init_state: int | None = None  # LIBERO: index into the task's official init states
+
+    def label(self) -> dict[str, Any]:
+        """The fields that identify the episode in the report."""
+        out: dict[str, Any] = {"seed": self.seed}
+        if self.task:
+            out["task"] = self.task
+        if self.init_state is not None:
+            out["init_state"] = self.init_state
+        return out
+
+
+class Simulator(Protocol):
+    """Builds and drives environments; picklable, because worker processes get a copy."""
+
+    def make(self, task: str) -> Any: ...
+
+    def reset(self, env: Any, episode: Episode) -> dict[str, np.ndarray]: ...
+
+    def step(self, env: Any, action: np.ndarray) -> dict[str, np.ndarray]: ...
+
+    def success(self, env: Any) -> bool: ...
+
+    def close(self, env: Any) -> None: ...
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def run_episode(
+    client: PolicyClient, sim: Simulator, env: Any, episode: Episode, options: RunOptions
+) -> dict[str, Any]:
+    """One episode on one ``StreamActions`` session.
+
+    The server's observation window must hold consecutive control steps, as the training
+    windows do (``training.dataset``: the frames at t - T + 1 .. t). So with an observation
+    history above 1, the frame after every executed action goes to the server, the ones
+    inside a chunk with ``predict=False`` (appended to the history, no chunk computed);
+    sending only the frame that asks for the next chunk would leave the window's frames a
+    chunk apart. With a history of 1 those frames would be discarded unseen: not sent.
+    """
+    send_every_frame = client.info.obs_history > 1
+    obs = sim.reset(env, episode)
+    latencies: list[float] = []
+    steps, success = 0, False
+    with client.session(
+        episode.instruction, steps=options.denoising_steps, seed=episode.seed
+    ) as session:
+        while steps < episode.horizon and not success:
+            start = time.perf_counter()
+            chunk = session.step(obs)
+            latencies.append((time.perf_counter() - start) * 1e3)
+            assert chunk is not None
+            actions = chunk.actions[: options.execute or len(chunk.actions)]
+            for i, action in enumerate(actions):
+                obs = sim.step(env, action.astype(np.float64))
+                steps += 1
+                if sim.success(env):
+                    success = True
+                    break
+                if steps >= episode.horizon:
+                    break
+                if send_every_frame and i < len(actions) - 1:  # the last one asks for a chunk
+                    session.step(obs, predict=False)
+    return {**episode.label(), "success": success, "length": steps, "latencies_ms": latencies}
+
+
+class _Envs:
+    """One live environment at a time: the one of the task run last."""
+
+    def __init__(self, sim: Simulator) -> None:
+        self.sim, self.task, self.env = sim, "", None
+
+    def get(self, task: str) -> Any:
+        if self.env is None or task != self.task:
+            self.close()
+            self.env, self.task = self.sim.make(task), task
+        return self.env
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.sim.close(self.env)
+            self.env = None
+
+
+# One client and one environment cache per worker process, made by _init_worker.
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(sim: Simulator, options: RunOptions) -> None:
+    client = options.client()
+    client.wait_ready()
+    envs = _Envs(sim)
+    _WORKER.update(client=client, envs=envs, sim=sim, options=options)
+
+    def close() -> None:
+        envs.close()
+        client.close()
+
+    Finalize(None, close, exitpriority=10)  # runs when the pool's worker exits
+
+
+def _worker_episode(episode: Episode) -> dict[str, Any]:
+    env = _WORKER["envs"].get(episode.task)
+    return run_episode(_WORKER["client"], _WORKER["sim"], env, episode, _WORKER["options"])
+
+
+def run_episodes(
+    client: PolicyClient,
+    sim: Simulator,
+    episodes: Sequence[Episode],
+    options: RunOptions,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Every episode, in ``options.workers`` processes (each with its own environment, client
+    and streams) or in this one with ``client``; results in the order of ``episodes``."""
+    results: list[dict[str, Any] | None] = [None] * len(episodes)
+    finished: list[dict[str, Any]] = []
+
+    def done(index: int, result: dict[str, Any]) -> None:
+        results[index] = result
+        finished.append(result)
+        if progress:
+            _progress(len(finished), len(episodes), sum(e["success"] for e in finished))
+
+    if options.workers > 1 and len(episodes) > 1:
+        # spawn, not fork: neither a gRPC channel nor a GL context survives a fork.
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(
+            max_workers=min(options.workers, len(episodes)),
+            mp_context=ctx,
+            initializer=_init_worker,
+            initargs=(sim, options),
+        ) as pool:
+            futures = {pool.submit(_worker_episode, e): i for i, e in enumerate(episodes)}
+            for future in as_completed(futures):
+                done(futures[future], future.result())
+    else:
+        envs = _Envs(sim)
+        try:
+            for i, episode in enumerate(episodes):
+                done(i, run_episode(client, sim, envs.get(episode.task), episode, options))
+        finally:
+            envs.close()
+    return [r for r in results if r is not None]
+
+
+def percentiles(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": math.nan, "p95": math.nan, "p99": math.nan, "mean": math.nan}
+    arr = np.asarray(values)
+    p50, p95, p99 = np.percentile(arr, [50, 95, 99])
+    return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "mean": float(arr.mean())}
+
+
+def _progress(done: int, total: int, successes: int) -> None:
+    line = f"episode {done}/{total}: {successes} successes"
+    if sys.stdout.isatty():  # one updating line on a terminal, a line per 10 in a log
+        print(f"\r{line}", end="\n" if done == total else "", flush=True)
+    elif done % 10 == 0 or done == total:
+        print(line, flush=True)
+
+
+def summarize(episodes: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success rate with its 95 % Wilson interval, lengths and round-trip latencies."""
+    successes = sum(e["success"] for e in episodes)
+    latencies = [lat for e in episodes for lat in e["latencies_ms"]]
+    low, high = wilson_interval(successes, len(episodes))
+    lengths = [e["length"] for e in episodes]
+    won = [e["length"] for e in episodes if e["success"]]
+    return {
+        "success_rate": successes / max(1, len(episodes)),
+        "successes": successes,
+        "episodes": len(episodes),
+        "success_ci95": [low, high],
+        "mean_episode_length": float(np.mean(lengths)) if lengths else math.nan,
+        "mean_success_length": float(np.mean(won)) if won else math.nan,
+        "latency_ms": percentiles(latencies),
+        "requests": len(latencies),
+    }
+
+
+def model_report(info: Any) -> dict[str, Any]:
+    """The served model as the report records it (``info``: a PolicyInfo)."""
+    return {
+        "name": info.model,
+        "version": info.version,
+        "runtime": info.runtime,
+        **dict(info.components),
+    }
+
+
+def per_episode(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [{k: v for k, v in e.items() if k != "latencies_ms"} for e in episodes]
+
+
+def print_summary(
+    report: dict[str, Any],
+    scope: list[tuple[str, str]],
+    more: list[tuple[str, str]] = [],  # noqa: B006 (read only)
+    out: Callable[[str], None] = print,
+) -> None:
+    """The report's summary lines: the model, ``scope`` (what was evaluated), the success rate
+    and ``more`` results, lengths, round-trip latency and wall time."""
+    lat = report["latency_ms"]
+    rows = [
+        ("model", f"{report['model']['name']} ({report['model']['runtime']})"),
+        *scope,
+        ("denoising steps", str(report["denoising_steps"])),
+        ("success rate", success_text(report)),
+        *more,
+        ("mean episode length", f"{report['mean_episode_length']:.1f} steps"),
+        ("round trip p50/p95/p99", f"{lat['p50']:.2f} / {lat['p95']:.2f} / {lat['p99']:.2f} ms"),
+        ("requests", str(report["requests"])),
+        ("wall time", f"{report['seconds']:.1f} s"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    for key, value in rows:
+        out(f"{key:<{width}}  {value}")
+
+
+def success_text(stats: dict[str, Any]) -> str:
+    """``"96.0 % (48/50, 95 % CI 86.5-98.9 %)"``."""
+    low, high = stats["success_ci95"]
+    return (
+        f"{100 * stats['success_rate']:.1f} % ({stats['successes']}/{stats['episodes']}, "
+        f"95 % CI {100 * low:.1f}-{100 * high:.1f} %)"
+    )
