@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from clients.sim.rendering import gl_unavailable_reason
 from tests.conftest import tiny_config, write_model
 from xil_server.config import (
     ObservationSpec,
@@ -37,6 +38,7 @@ INSTRUCTION = "pick up the alphabet soup and place it in the basket"
 STATE_KEYS = {"robot0_eef_pos": 3, "robot0_gripper_qpos": 2, "alphabet_soup_1_pos": 3}
 CAMERA = "agentview_image"
 CHUNK = 4
+_GL_REASON = gl_unavailable_reason()  # the LIBERO venv renders with the same system GL
 
 
 def _models(root: Path) -> Path:
@@ -101,6 +103,7 @@ def _xil_eval(*args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
+@pytest.mark.skipif(_GL_REASON is not None, reason=_GL_REASON or "")
 def test_libero_episode_through_stream_actions(server: str, tmp_path: Path) -> None:
     """A real libero_object episode from official init state 3 of task 0, 7 steps with two of
     each 4-action chunk executed (requests at steps 0, 2, 4, 6), the instruction accepted by a
