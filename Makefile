@@ -37,7 +37,10 @@ demo: install
 
 test: lint pytest
 
-pytest: install libero
+# The LIBERO tests need .venv-libero; where it cannot be built (no registry) they are skipped,
+# with the reason in pytest's summary, and the rest still runs.
+pytest: install
+	$(MAKE) libero || echo "make libero failed: tests/test_libero.py will be skipped"
 	$(PY) -m pytest -q
 
 lint: install
