@@ -198,22 +198,27 @@ def evaluate_suite(cfg: SuiteConfig, progress: bool = True) -> dict[str, Any]:
     }
 
 
-def task_table(report: dict[str, Any]) -> list[str]:
-    """The per-task table as Markdown, then the suite average, the way the paper's read."""
-    lines = [
-        "| task | instruction | success | 95 % CI | mean length | latency p50 ms |",
-        "| ---: | --- | ---: | ---: | ---: | ---: |",
-    ]
+def task_table(report: dict[str, Any], latency: bool = True, average: str = "") -> list[str]:
+    """The per-task table as Markdown, then the suite average, the way the paper's read;
+    ``latency``: a column of each task's p50 round trip; ``average``: the last row's label
+    (default "**<suite> average**")."""
+    head = ["task", "instruction", "success", "95 % CI", "mean length"]
+    head += ["latency p50 ms"] if latency else []
+    lines = ["| " + " | ".join(head) + " |", "| ---: | --- |" + " ---: |" * (len(head) - 2)]
     for row in report["per_task"]:
         low, high = row["success_ci95"]
-        lines.append(
-            f"| {row['task']} | {row['instruction']} | {100 * row['success_rate']:.1f} % "
-            f"({row['successes']}/{row['episodes']}) | {100 * low:.1f}-{100 * high:.1f} % | "
-            f"{row['mean_episode_length']:.1f} | {row['latency_ms']['p50']:.2f} |"
-        )
-    lines.append(
-        f"| | **{report['suite']} average** | {100 * report['suite_average']:.1f} % | | | |"
-    )
+        cells = [
+            str(row["task"]),
+            row["instruction"],
+            f"{100 * row['success_rate']:.1f} % ({row['successes']}/{row['episodes']})",
+            f"{100 * low:.1f}-{100 * high:.1f} %",
+            f"{row['mean_episode_length']:.1f}",
+        ]
+        cells += [f"{row['latency_ms']['p50']:.2f}"] if latency else []
+        lines.append("| " + " | ".join(cells) + " |")
+    label = average or f"**{report['suite']} average**"
+    empty = " |" * (len(head) - 3)
+    lines.append(f"| | {label} | {100 * report['suite_average']:.1f} % |{empty}")
     return lines
 
 

@@ -233,23 +233,16 @@ def measure(suite: str, tasks: str, init_states: str) -> dict[str, Any]:
 
 
 def table(report: dict[str, Any]) -> str:
+    from clients.libero.evaluate import task_table
+
     lines = [
         f"# Scripted expert on {report['suite']}: official init states",
         "",
         f"`{report['command']}` (commit {report['git_commit']}); horizon {report['horizon']} "
         "steps, LIBERO's success check.",
         "",
-        "| task | instruction | success | 95 % CI | mean length |",
-        "| ---: | --- | ---: | ---: | ---: |",
+        *task_table(report, latency=False, average="**average over tasks**"),
     ]
-    for row in report["per_task"]:
-        low, high = row["success_ci95"]
-        lines.append(
-            f"| {row['task']} | {row['instruction']} | {100 * row['success_rate']:.1f} % "
-            f"({row['successes']}/{row['episodes']}) | {100 * low:.1f}-{100 * high:.1f} % | "
-            f"{row['mean_episode_length']:.1f} |"
-        )
-    lines.append(f"| | **average over tasks** | {100 * report['suite_average']:.1f} % | | |")
     return "\n".join(lines) + "\n"
 
 
