@@ -5,7 +5,8 @@ then alternates one in-process ``PolicyEngine.predict`` and one ``Predict`` roun
 loopback with the same observation, so machine noise hits both alike. The server's own
 histograms (``xil_request_phase_seconds`` on its /metrics: queue wait, codec, inference)
 split the gRPC time: the mean of each phase over the measured requests, and what is left
-(client encode/decode, gRPC transport, thread hand-offs outside the phases). Models: the shipped
+(client encode/decode, gRPC transport, thread hand-offs outside the phases), beside the
+in-process mean that the server's inference mean compares with. Models: the shipped
 state model and a two-camera image model (two 128 px RGB cameras through ResNet-18 trunks,
 embedding 256, 8 layers; random weights). Prints a table and, last, one JSON line (also written to
 results/benchmarks/serve_overhead.json).
@@ -120,18 +121,23 @@ def main() -> None:
         for label, (path, n) in models.items():
             local, remote, phases = measure(path, n, args.warmup, args.threads)
             lp, rp = float(np.median(local)), float(np.median(remote))
-            split[label] = phases | {"rest": float(np.mean(remote)) - sum(phases.values())}
+            split[label] = phases | {
+                "rest": float(np.mean(remote)) - sum(phases.values()),
+                "in-process": float(np.mean(local)),
+            }
             result[f"{label}_requests"] = n
             result[f"{label}_in_process_p50_ms"] = round(lp, 3)
             result[f"{label}_grpc_p50_ms"] = round(rp, 3)
+            result[f"{label}_in_process_mean_ms"] = round(float(np.mean(local)), 3)
+            result[f"{label}_grpc_mean_ms"] = round(float(np.mean(remote)), 3)
             result[f"{label}_grpc_p99_ms"] = round(float(np.percentile(remote, 99)), 3)
             result[f"{label}_overhead_p50_ms"] = round(rp - lp, 3)
             result[f"{label}_grpc_over_in_process_p50_ratio"] = round(rp / lp, 3)
             print(f"{label:<16}{lp:>14.2f}ms{rp:>10.2f}ms{rp - lp:>9.2f}ms{rp / lp:>8.3f}")
-            for phase, ms in split[label].items():
-                result[f"{label}_server_{phase}_mean_ms"] = round(ms, 3)
+            for phase in (*PHASES, "rest"):
+                result[f"{label}_server_{phase}_mean_ms"] = round(split[label][phase], 3)
     print("\nwhere a gRPC request's time goes (means, ms; rest = client codec + transport)")
-    print(f"{'model':<16}" + "".join(f"{p:>11}" for p in (*PHASES, "rest")))
+    print(f"{'model':<16}" + "".join(f"{p:>11}" for p in (*PHASES, "rest", "in-process")))
     for label, phases in split.items():
         print(f"{label:<16}" + "".join(f"{ms:>11.3f}" for ms in phases.values()))
     write_result("serve_overhead", result)

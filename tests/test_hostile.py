@@ -425,8 +425,9 @@ def slow_server(engine: PolicyEngine, **batching: Any) -> PolicyServer:
 
 
 def running(server: PolicyServer) -> bool:
-    """The slow model's worker is running a batch (the one the test sent)."""
-    return bool(server.models["slow"].batcher._in_hand)
+    """The slow model is running a request (the one the test sent): a batch of its worker,
+    or a request run inline in its RPC thread."""
+    return server.models["slow"].batcher.busy()
 
 
 def batches_run(server: PolicyServer) -> float:
@@ -481,34 +482,44 @@ def test_a_waiting_request_lets_go_at_its_deadline(slow_engine: PolicyEngine) ->
 def test_a_crashed_worker_restarts_and_health_says_so(tiny_model: Path) -> None:
     engine = load_engine(tiny_model)
     server = PolicyServer({"tiny": engine}, ServerConfig(port=0)).start()
-    latency = server.metrics.latency
-    real_labels = latency.labels
+    batcher = server.models["tiny"].batcher
+    real_live = batcher._live
     crashes = [1]
 
-    def faulty(*names: str) -> Any:  # a fault outside the model call: the queue metric
-        if names[-1] == "queue" and crashes:
+    def faulty(jobs: Any) -> Any:  # a fault in the worker outside the model call
+        if crashes:
             crashes.pop()
             raise RuntimeError("injected fault in the batching worker")
-        return real_labels(*names)
+        return real_live(jobs)
 
     try:
-        latency.labels = faulty  # type: ignore[method-assign]
+        batcher._live = faulty  # type: ignore[method-assign]
         with PolicyClient(server.target, timeout_s=10) as client:
-            with pytest.raises(PolicyError) as info:
-                client.predict(observation(SPEC, (2,)))
-            assert info.value.code == grpc.StatusCode.INTERNAL
-            assert "batching worker failed" in info.value.message
+            outcome: list[Any] = []
+
+            def call() -> None:
+                try:
+                    client.predict(observation(SPEC, (2,)))
+                except PolicyError as err:
+                    outcome.append(err)
+
+            with batcher._run_lock:  # the model busy: the request queues for the worker
+                caller = threading.Thread(target=call)
+                caller.start()
+                wait_for(lambda: len(batcher) == 1)
+            caller.join()
+            assert outcome and outcome[0].code == grpc.StatusCode.INTERNAL
+            assert "batching worker failed" in outcome[0].message
             # Restarted: the next request is answered, and the model is SERVING again.
             assert client.predict(observation(SPEC, (2,))).actions.shape == (4, 7)
-        assert server.models["tiny"].batcher.restarts == 1
+        assert batcher.restarts == 1
         assert server.metrics.worker_restarts.labels("tiny")._value.get() == 1  # type: ignore[attr-defined]
         stub = health_pb2_grpc.HealthStub(grpc.insecure_channel(server.target))
-        reply = stub.Check(
-            health_pb2.HealthCheckRequest(service="xil.v1.PolicyService/tiny"), timeout=5
-        )
-        assert reply.status == health_pb2.HealthCheckResponse.SERVING
+        check = health_pb2.HealthCheckRequest(service="xil.v1.PolicyService/tiny")
+        serving = health_pb2.HealthCheckResponse.SERVING
+        wait_for(lambda: stub.Check(check, timeout=5).status == serving)  # restarted
     finally:
-        latency.labels = real_labels  # type: ignore[method-assign]
+        batcher._live = real_live  # type: ignore[method-assign]
         server.stop()
 
 

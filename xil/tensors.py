@@ -60,13 +60,14 @@ def decode(msg: pb.Tensor, name: str = "tensor", max_elements: int = 1 << 26) ->
             "(no tensor of that shape can be represented)"
         )
     expected = count * dtype.itemsize
-    if len(msg.data) != expected:
+    data = msg.data  # read once: each read of a bytes field can copy the whole payload
+    if len(data) != expected:
         raise TensorError(
-            f"{name}: {len(msg.data)} data bytes do not match shape {list(shape)} of "
+            f"{name}: {len(data)} data bytes do not match shape {list(shape)} of "
             f"{msg.dtype} ({expected} bytes expected)"
         )
     try:
-        return np.frombuffer(msg.data, dtype=dtype).reshape(shape)
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
     except ValueError as err:  # a shape numpy cannot represent, whatever its byte count
         raise TensorError(f"{name}: shape {list(shape)} cannot be represented ({err})") from None
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -66,6 +66,12 @@ class SamplingPlan:
     @property
     def steps(self) -> int:
         return len(self.noise_level)
+
+    @cached_property
+    def coefficients32(self) -> dict[str, np.ndarray]:
+        """The per-step coefficients as float32 (S,), converted once per plan (make_plan
+        caches plans, so once per step count), not on every request."""
+        return {name: getattr(self, name).astype(np.float32) for name in _COEFFICIENTS}
 
 
 # --------------------------------------------------------------------------- BESO / EDM
@@ -228,7 +234,7 @@ NoiseSource = Callable[[], np.ndarray]
 
 def run_plan(plan: SamplingPlan, denoise: Denoise, noise: NoiseSource, batch: int) -> np.ndarray:
     """Execute ``plan``; ``denoise(x_in (B,Ta,Da), level (B,)) -> (B,Ta,Da)``, ``noise() -> (B,Ta,Da)``."""
-    c = {name: getattr(plan, name).astype(np.float32) for name in _COEFFICIENTS}
+    c = plan.coefficients32
     x = np.float32(plan.init_scale) * noise()
     for i in range(plan.steps):
         level = np.full((batch,), plan.noise_level[i], dtype=np.float32)

@@ -1,8 +1,13 @@
 """Dynamic batching: one worker thread per model runs every request of that model, so the
 model never runs in an RPC thread and never blocks other models, health or info calls.
 
-Greedy by default (``max_wait_ms`` 0): a request that finds the worker idle runs at once;
-requests that arrive while a batch is running form the next batch, up to ``max_batch_size``.
+Greedy by default (``max_wait_ms`` 0): a request that finds the model idle and nothing
+queued runs at once, in its own RPC thread (no hand-off to the worker and back: two thread
+wake-ups, each up to a GIL switch interval on a busy machine); requests that arrive while a
+model call is running queue and form the next batch, up to ``max_batch_size``. One lock per
+model (``_run_lock``), taken by the worker for each batch and by an inline request, keeps a
+model to one call at a time; the worker takes its batch from the queue only once it holds
+the lock, so the requests that queued behind an inline call still form one batch.
 A batch holds one step count; step counts take turns (round robin), so a request waits for
 at most the batch in progress plus one batch of each other step count, never for every
 queued request of a slower step count.
@@ -93,6 +98,12 @@ class Batcher:
         self._queued = 0
         self._closed = False
         self._in_hand: list[Job] = []  # the batch being run (failed if the worker dies)
+        self._run_lock = threading.Lock()  # held by whoever runs the model: one call at a time
+        self._inline = metrics.child(metrics.inline, name)
+        self._queue_time = metrics.child(metrics.latency, name, "queue")
+        self._inference_time = metrics.child(metrics.latency, name, "inference")
+        self._batch_size = metrics.child(metrics.batch_size, name)
+        self._nonfinite = metrics.child(metrics.nonfinite, name)
         self.restarts = 0
         self.thread = threading.Thread(target=self._supervise, name=f"batcher-{name}", daemon=True)
         self.thread.start()
@@ -100,6 +111,8 @@ class Batcher:
     # ------------------------------------------------------------------ the RPC side
 
     def submit(self, job: Job) -> Future[Result]:
+        """Queue ``job``; or, greedy batching with the model idle and nothing queued, run it
+        now in the calling thread. The future is done when an inline run returns."""
         with self._cond:
             if self._closed:
                 raise unavailable(f"model {self.name!r} is shutting down: retry elsewhere")
@@ -109,13 +122,37 @@ class Batcher:
                     f"model {self.name!r} has {self._queued} requests queued (the limit): "
                     "retry later",
                 )
-            queue = self._queues.setdefault(job.steps, deque())
-            if not queue:
-                self._turns.append(job.steps)
-            queue.append(job)
-            self._queued += 1
-            self._cond.notify_all()
+            inline = (
+                self.max_wait_s == 0
+                and self._queued == 0
+                and self._run_lock.acquire(blocking=False)
+            )
+            if not inline:
+                queue = self._queues.setdefault(job.steps, deque())
+                if not queue:
+                    self._turns.append(job.steps)
+                queue.append(job)
+                self._queued += 1
+                self._cond.notify_all()
+                return job.future
+        try:
+            self._inline.inc()
+            self._run(job.steps, [job])
+        except Exception as err:  # outside the model call (which _run answers itself)
+            fail(job, self._internal(err))
+        finally:
+            self._run_lock.release()
+        if job.deadline is not None and time.monotonic() > job.deadline:
+            # A model call cannot be interrupted: its RPC ends when the call does.
+            raise RequestError(
+                grpc.StatusCode.DEADLINE_EXCEEDED,
+                f"deadline passed while model {self.name!r} ran the request",
+            )
         return job.future
+
+    def busy(self) -> bool:
+        """A model call is running (a batch of the worker's, or an inline request)."""
+        return self._run_lock.locked()
 
     def __len__(self) -> int:
         with self._cond:
@@ -153,16 +190,28 @@ class Batcher:
                     self.on_health(True)
 
     def _loop(self) -> None:
-        while (batch := self._next_batch()) is not None:
-            self._in_hand = batch
-            self._run(batch[0].steps, batch)
-            self._in_hand = []
+        while self._wait_for_work():
+            # The batch is taken once the model is ours: what queued behind an inline call
+            # (or the previous batch) is one batch.
+            with self._run_lock:
+                batch = self._next_batch()
+                if batch is None:
+                    return
+                self._in_hand = batch
+                self._run(batch[0].steps, batch)
+                self._in_hand = []
 
-    def _next_batch(self) -> list[Job] | None:
-        """Up to max_batch_size jobs of the step count whose turn it is; None once closed."""
+    def _wait_for_work(self) -> bool:
+        """Until a job is queued (True) or the batcher is closed (False)."""
         with self._cond:
             self._cond.wait_for(lambda: self._closed or self._queued > 0)
-            if self._closed:
+            return not self._closed
+
+    def _next_batch(self) -> list[Job] | None:
+        """Up to max_batch_size jobs of the step count whose turn it is; None once closed.
+        Only the worker takes jobs out of the queue, so after _wait_for_work one is there."""
+        with self._cond:
+            if self._closed or self._queued == 0:
                 return None
             steps = self._turns[0]
             queue = self._queues[steps]
@@ -194,7 +243,7 @@ class Batcher:
                 fail(job, RequestError(grpc.StatusCode.DEADLINE_EXCEEDED,
                                        "deadline passed in the queue"))  # fmt: skip
                 continue
-            self.metrics.latency.labels(self.name, "queue").observe(now - job.enqueued)
+            self._queue_time.observe(now - job.enqueued)
             live.append(job)
         return live
 
@@ -220,8 +269,8 @@ class Batcher:
         obs = {k: np.concatenate([j.window[k] for j in jobs]) for k in jobs[0].window}
         instructions = [j.instruction for j in jobs]
         pred = self.engine.predict(obs, steps, [j.rng for j in jobs], instructions)
-        self.metrics.latency.labels(self.name, "inference").observe(pred.inference_ms / 1e3)
-        self.metrics.batch_size.labels(self.name).observe(len(jobs))
+        self._inference_time.observe(pred.inference_ms / 1e3)
+        self._batch_size.observe(len(jobs))
         return pred.actions, pred.inference_ms
 
     def _deliver(self, jobs: list[Job], pred: tuple[np.ndarray, float]) -> None:
@@ -231,7 +280,7 @@ class Batcher:
             if finite[i]:
                 job.future.set_result(Result(actions[i], inference_ms, len(jobs)))
                 continue
-            self.metrics.nonfinite.labels(self.name).inc()
+            self._nonfinite.inc()
             bad = int((~np.isfinite(actions[i])).sum())
             fail(job, RequestError(
                 grpc.StatusCode.INTERNAL,

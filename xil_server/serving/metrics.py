@@ -3,6 +3,8 @@ process, e.g. in tests)."""
 
 from __future__ import annotations
 
+from typing import Any
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
 
 # Latency buckets from 0.1 ms to 10 s.
@@ -29,6 +31,7 @@ _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128)
 class Metrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
+        self._children: dict[tuple[int, tuple[str, ...]], Any] = {}
         self.latency = Histogram(
             "xil_request_phase_seconds",
             "Server-side time per request, split into queue wait, inference and codec",
@@ -54,10 +57,25 @@ class Metrics:
             ["model"],
             registry=self.registry,
         )
+        self.inline = Counter(
+            "xil_inline_requests_total",
+            "Requests run at once in their RPC thread (model idle, nothing queued)",
+            ["model"],
+            registry=self.registry,
+        )
         self.worker_restarts = Counter(
             "xil_batcher_restarts_total", "Batching worker restarts after a failure", ["model"],
             registry=self.registry,
         )  # fmt: skip
+
+    def child(self, metric: Any, *labels: str) -> Any:
+        """``metric.labels(*labels)``, cached: ``labels`` takes a lock and validates its
+        arguments on every call, a cost the per-request path need not pay."""
+        key = (id(metric), labels)
+        found = self._children.get(key)
+        if found is None:  # a race creates the same child twice: labels() returns one
+            found = self._children[key] = metric.labels(*labels)
+        return found
 
     def serve_http(self, port: int, host: str = "127.0.0.1") -> int:
         """Expose /metrics; returns the bound port (0 picks a free one)."""

@@ -284,13 +284,15 @@ class PolicyServicer:
                 error = self._internal(method, err)
                 self.metrics.responses.labels(method, error.code.name).inc()
                 context.abort(error.code, error.message)
-            self.metrics.responses.labels(method, "OK").inc()
+            self.metrics.child(self.metrics.responses, method, "OK").inc()
             return iter((result,))
 
         return behavior
 
     def _codec(self, model: str, start: float) -> None:
-        self.metrics.latency.labels(model, "codec").observe(time.perf_counter() - start)
+        self.metrics.child(self.metrics.latency, model, "codec").observe(
+            time.perf_counter() - start
+        )
 
     # ------------------------------------------------------------------ RPCs
 
@@ -368,7 +370,7 @@ class _Stream:
         try:
             request = parse(pb.StreamRequest, raw, "StreamActions", servicer.request_limit)
             response = self._dispatch(request)
-            servicer.metrics.responses.labels("StreamActions", "OK").inc()
+            servicer.metrics.child(servicer.metrics.responses, "StreamActions", "OK").inc()
             return response
         except RequestError as err:
             error = err

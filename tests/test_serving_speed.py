@@ -1,0 +1,193 @@
+"""The serving fast paths: a request that finds its model idle runs inline in its RPC thread
+(counted), requests that arrive while the model runs still form one batch, a model never
+runs two calls at once, and the per-request work that is now done once (plan coefficients,
+metric label children, a tensor's bytes)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clients.client import PolicyClient
+from tests.conftest import SPEC, observation, tiny_config
+from xil import tensors
+from xil.v1 import policy_pb2 as pb
+from xil_server.runtime.engine import load_engine
+from xil_server.samplers import make_plan, run_plan
+from xil_server.serving.config import ServerConfig
+from xil_server.serving.metrics import Metrics
+from xil_server.serving.service import PolicyServer
+
+
+def inline_count(server: PolicyServer, model: str) -> float:
+    return float(server.metrics.inline.labels(model)._value.get())
+
+
+class Recorder:
+    """Wraps engine.predict: the batch size of every call and the most calls at once."""
+
+    def __init__(self, engine: Any, hold_s: float = 0.0) -> None:
+        self.real = engine.predict
+        self.hold_s = hold_s
+        self.sizes: list[int] = []
+        self.running = 0
+        self.most = 0
+        self.lock = threading.Lock()
+
+    def __call__(self, obs: Any, *args: Any, **kwargs: Any) -> Any:
+        with self.lock:
+            self.running += 1
+            self.most = max(self.most, self.running)
+            self.sizes.append(len(obs["hinge"]))
+        try:
+            time.sleep(self.hold_s)  # a slow model: others arrive while it runs
+            return self.real(obs, *args, **kwargs)
+        finally:
+            with self.lock:
+                self.running -= 1
+
+
+def test_a_lone_request_runs_inline(tiny_model: Path) -> None:
+    engine = load_engine(tiny_model)
+    server = PolicyServer({"tiny": engine}, ServerConfig(port=0)).start()
+    try:
+        before = inline_count(server, "tiny")  # the warm-up ran inline too
+        window = observation(SPEC, (2,))
+        with PolicyClient(server.target, timeout_s=30) as client:
+            served = [client.predict(window, steps=3, seed=seed).actions for seed in range(3)]
+            with client.session() as session:
+                session.step(observation(SPEC))
+        assert inline_count(server, "tiny") - before == 4
+        assert len(server.models["tiny"].batcher) == 0
+        batch = {k: v[None] for k, v in window.items()}
+        local = engine.predict(batch, 3, [np.random.default_rng(2)]).actions[0]
+        np.testing.assert_array_equal(served[2], local)  # alone: bit-identical
+    finally:
+        server.stop()
+
+
+def test_requests_behind_an_inline_call_form_one_batch(tiny_model: Path) -> None:
+    engine = load_engine(tiny_model)
+    server = PolicyServer({"tiny": engine}, ServerConfig(port=0)).start()
+    recorder = Recorder(engine, hold_s=0.5)
+    batcher = server.models["tiny"].batcher
+    try:
+        engine.predict = recorder  # type: ignore[method-assign]
+        before = inline_count(server, "tiny")
+        with PolicyClient(server.target, timeout_s=30) as client:
+            window = observation(SPEC, (2,))
+            first = threading.Thread(target=lambda: client.predict(window, seed=0))
+            first.start()
+            deadline = time.monotonic() + 10
+            while not batcher.busy() and time.monotonic() < deadline:
+                time.sleep(0.005)
+            assert batcher.busy()
+            rest = [
+                threading.Thread(target=lambda i=i: client.predict(window, seed=i))
+                for i in range(1, 5)
+            ]
+            for t in rest:
+                t.start()
+            for t in [first, *rest]:
+                t.join()
+        assert inline_count(server, "tiny") - before == 1  # only the first: the others queued
+        assert recorder.sizes == [1, 4]  # the four that arrived meanwhile: one batch
+        assert recorder.most == 1  # never two model calls at once
+    finally:
+        engine.predict = recorder.real  # type: ignore[method-assign]
+        server.stop()
+
+
+def test_concurrent_requests_never_overlap_model_calls(tiny_model: Path) -> None:
+    engine = load_engine(tiny_model)
+    server = PolicyServer({"tiny": engine}, ServerConfig(port=0)).start()
+    recorder = Recorder(engine, hold_s=0.01)
+    try:
+        engine.predict = recorder  # type: ignore[method-assign]
+        before = inline_count(server, "tiny")
+        with PolicyClient(server.target, timeout_s=30) as client:
+            window = observation(SPEC, (2,))
+
+            def calls(offset: int) -> None:
+                for i in range(6):
+                    client.predict(window, seed=offset + i)
+
+            threads = [threading.Thread(target=calls, args=(10 * k,)) for k in range(6)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+        assert recorder.most == 1
+        assert sum(recorder.sizes) == 36  # every request answered once
+        assert max(recorder.sizes) > 1  # under load, batches formed
+        assert inline_count(server, "tiny") > before  # and idle moments ran inline
+    finally:
+        engine.predict = recorder.real  # type: ignore[method-assign]
+        server.stop()
+
+
+def test_plan_coefficients_are_converted_once() -> None:
+    head = tiny_config().head
+    plan = make_plan(head, 3)
+    coefficients = plan.coefficients32
+    assert make_plan(head, 3).coefficients32 is coefficients
+    for name, values in coefficients.items():
+        assert values.dtype == np.float32
+        np.testing.assert_array_equal(values, getattr(plan, name).astype(np.float32))
+    # The plan run with the cached coefficients: the reference loop written out in float32.
+    rng = np.random.default_rng(0)
+    noise = [rng.standard_normal((1, 4, 7), dtype=np.float32) for _ in range(plan.steps + 1)]
+    draws = iter(noise)
+
+    def denoise(x: np.ndarray, level: np.ndarray) -> np.ndarray:
+        return np.tanh(x) * level[:, None, None]
+
+    out = run_plan(plan, denoise, lambda: next(draws), 1)
+    draws = iter(noise)
+    x = np.float32(plan.init_scale) * next(draws)
+    for i in range(plan.steps):
+        f = {n: np.float32(getattr(plan, n)[i]) for n in coefficients}
+        pred = denoise(f["input_scale"] * x, np.full((1,), plan.noise_level[i], np.float32))
+        x0 = f["x0_from_x"] * x + f["x0_from_pred"] * pred
+        if plan.clip is not None:
+            x0 = np.clip(x0, -plan.clip, plan.clip)
+        x = f["next_from_x"] * x + f["next_from_x0"] * x0
+        if plan.noise_coef[i] > 0:
+            x = x + f["noise_coef"] * next(draws)
+    np.testing.assert_array_equal(out, x)
+
+
+def test_metric_children_are_cached() -> None:
+    metrics = Metrics()
+    child = metrics.child(metrics.latency, "m", "codec")
+    assert metrics.child(metrics.latency, "m", "codec") is child
+    assert child is metrics.latency.labels("m", "codec")
+    assert metrics.child(metrics.latency, "m", "queue") is not child
+
+
+class CountingTensor:
+    """A Tensor message whose ``data`` counts its reads (a real pb.Tensor returns a fresh
+    bytes object per read, which cannot be counted)."""
+
+    def __init__(self, message: pb.Tensor) -> None:
+        self.message = message
+        self.dtype = message.dtype
+        self.shape = message.shape
+        self.reads = 0
+
+    @property
+    def data(self) -> bytes:
+        self.reads += 1
+        return self.message.data
+
+
+def test_a_tensor_s_bytes_are_read_once() -> None:
+    array = np.arange(12, dtype=np.float32).reshape(3, 4)
+    msg = CountingTensor(tensors.encode(array))
+    decoded = tensors.decode(msg)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(decoded, array)
+    assert msg.reads == 1
