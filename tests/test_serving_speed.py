@@ -5,12 +5,16 @@ metric label children, a tensor's bytes)."""
 
 from __future__ import annotations
 
+import ctypes.util
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from clients.client import PolicyClient
 from tests.conftest import SPEC, observation, tiny_config
@@ -191,3 +195,36 @@ def test_a_tensor_s_bytes_are_read_once() -> None:
     decoded = tensors.decode(msg)  # type: ignore[arg-type]
     np.testing.assert_array_equal(decoded, array)
     assert msg.reads == 1
+
+
+MAPPED_PROBE = """
+import ctypes, ctypes.util, numpy as np
+from xil_server.serving.server import return_large_buffers
+
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in (
+        "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+        "fordblks", "keepcost")]
+
+libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+libc.mallinfo2.restype = MallInfo2
+assert return_large_buffers()
+for mib in (2, 16):
+    before = libc.mallinfo2().hblkhd
+    buffer = np.ones(mib << 20, np.uint8)
+    print(mib, libc.mallinfo2().hblkhd - before >= mib << 20)
+    del buffer
+"""
+
+
+def test_model_sized_buffers_stay_in_the_heap_and_request_sized_ones_are_mapped() -> None:
+    """The server's mmap threshold: a 2 MiB buffer (a camera model's activations at a small
+    batch) comes from the heap, reused request after request without page faults; a 16 MiB
+    one (a near-limit request) is mapped, and returned to the system when freed. Its own
+    process: the threshold is process-wide. glibc only (mallinfo2)."""
+    if not sys.platform.startswith("linux") or ctypes.util.find_library("c") is None:
+        pytest.skip("glibc's mallopt and mallinfo2 only")
+    out = subprocess.run(
+        [sys.executable, "-c", MAPPED_PROBE], capture_output=True, text=True, check=True
+    ).stdout.split("\n")
+    assert out[:2] == ["2 False", "16 True"]

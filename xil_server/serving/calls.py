@@ -5,7 +5,7 @@ handlers wait in a pool thread for the request message: clients that send header
 a message (authenticated or not) could hold every slot and every thread. So the server:
 
 * decides authentication in an interceptor, from the metadata, before anything is held;
-* registers its methods stream-shaped with raw bytes (:func:`raw_handlers`), so a handler
+* registers its methods with a request stream of raw bytes (:func:`raw_handlers`), so a handler
   starts without waiting for the message and parses it itself (an undecodable message is one
   INVALID_ARGUMENT, not grpcio's traceback);
 * caps the PolicyService calls holding an RPC thread below ``max_workers`` (:class:`Limit`),
@@ -177,20 +177,28 @@ def parse(message_type: Any, raw: bytes | None, method: str, limit: int) -> Any:
         ) from None
 
 
-def raw_handlers(
-    service: str, methods: dict[str, tuple[Callable[..., Any], Callable[[Any], bytes]]]
-) -> grpc.GenericRpcHandler:
-    """Stream-shaped, raw-bytes handlers: ``methods[name] = (behavior, serializer)``, where
-    ``behavior(requests: Iterator[bytes], context)`` returns an iterator of responses."""
-    return grpc.method_handlers_generic_handler(
-        service,
-        {
-            name: grpc.stream_stream_rpc_method_handler(
-                behavior, request_deserializer=None, response_serializer=serializer
-            )
-            for name, (behavior, serializer) in methods.items()
-        },
-    )
+Methods = dict[str, tuple[Callable[..., Any], Callable[[Any], bytes]]]
+
+
+def raw_handlers(service: str, unary: Methods, streams: Methods) -> grpc.GenericRpcHandler:
+    """Raw-bytes handlers with a request stream: ``methods[name] = (behavior, serializer)``,
+    where ``behavior(requests: Iterator[bytes], context)`` returns the one response
+    (``unary``) or an iterator of responses (``streams``). A unary method's response goes
+    out with its status in one operation; a streamed response would make the handler
+    thread wait for each message's send to complete (one more thread hand-off per call)."""
+    handlers = {
+        name: grpc.stream_unary_rpc_method_handler(
+            behavior, request_deserializer=None, response_serializer=serializer
+        )
+        for name, (behavior, serializer) in unary.items()
+    }
+    handlers.update(
+        (name, grpc.stream_stream_rpc_method_handler(
+            behavior, request_deserializer=None, response_serializer=serializer
+        ))
+        for name, (behavior, serializer) in streams.items()
+    )  # fmt: skip
+    return grpc.method_handlers_generic_handler(service, handlers)
 
 
 class BoundedUnary(grpc.ServerInterceptor):

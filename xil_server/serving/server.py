@@ -44,11 +44,16 @@ def load_models(config: ServerConfig) -> dict[str, PolicyEngine]:
 
 
 M_MMAP_THRESHOLD = -3  # glibc mallopt parameter
-LARGE_BUFFER_BYTES = 1 << 20
+# 8 MiB, not less: a model's own buffers at small batches stay below it (a 128 px camera's
+# first convolution is 1 MiB at batch 1) and are reused from the heap; mapped, each would
+# cost its page faults again on every request (a threshold of 1 MiB made the two-camera
+# model 40% slower per prediction, benchmarks/serve_overhead.py). Near-limit requests
+# (16 MiB in benchmarks.load --hostile, 64 MiB by default) are mapped and returned.
+LARGE_BUFFER_BYTES = 8 << 20
 
 
 def return_large_buffers() -> bool:
-    """Serve allocations of 1 MiB and more with their own mmap, returned to the system on
+    """Serve allocations of 8 MiB and more with their own mmap, returned to the system on
     free. glibc's default threshold rises after a large buffer is freed, so the next large
     request messages land in the heap, fragment it, and the server's resident memory grows
     round after round of near-limit requests. A no-op (False) off glibc."""

@@ -217,8 +217,9 @@ class PolicyServicer:
             name: (self._unary(name, message_type, body), serialize)
             for name, (message_type, body) in unary.items()
         }
-        methods["StreamActions"] = (self.stream_actions, serialize)
-        return raw_handlers(SERVICE_NAME, methods)
+        return raw_handlers(
+            SERVICE_NAME, methods, {"StreamActions": (self.stream_actions, serialize)}
+        )
 
     @contextmanager
     def in_flight(self) -> Iterator[None]:
@@ -265,11 +266,11 @@ class PolicyServicer:
 
     def _unary(
         self, method: str, message_type: Any, body: Callable[[Any, grpc.ServicerContext], T]
-    ) -> Callable[[Iterator[bytes], grpc.ServicerContext], Iterator[T]]:
+    ) -> Callable[[Iterator[bytes], grpc.ServicerContext], T]:
         """The stream-shaped behavior of a unary method: read and parse its one message,
         run ``body``; a RequestError becomes the call's status. Counts every outcome."""
 
-        def behavior(requests: Iterator[bytes], context: grpc.ServicerContext) -> Iterator[T]:
+        def behavior(requests: Iterator[bytes], context: grpc.ServicerContext) -> T:
             try:
                 with self.threads.hold():
                     raw = self._first(requests, context, method)
@@ -285,7 +286,7 @@ class PolicyServicer:
                 self.metrics.responses.labels(method, error.code.name).inc()
                 context.abort(error.code, error.message)
             self.metrics.child(self.metrics.responses, method, "OK").inc()
-            return iter((result,))
+            return result
 
         return behavior
 
