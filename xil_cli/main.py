@@ -85,6 +85,8 @@ SERVE_FLAGS = {
     "default_model": "default_model",
     "device": "device",
     "threads": "threads",
+    "runtime": "runtime",
+    "export_cache": "export_cache",
     "max_batch_size": "batching.max_batch_size",
     "max_wait_ms": "batching.max_wait_ms",
     "max_sessions": "sessions.max_sessions",
@@ -319,6 +321,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, help="default 50051; 0 picks a free port")
     p.add_argument("--device", help="default cpu")
     p.add_argument("--threads", type=int, help="runtime intra-op threads per model (default 1)")
+    p.add_argument(
+        "--runtime",
+        choices=("auto", "torch", "onnx"),
+        help="auto (default): what the model directory holds; onnx: serve a torch checkpoint "
+        "through an ONNX export made and parity-checked at load (needs --export-cache)",
+    )
+    p.add_argument(
+        "--export-cache", type=Path, help="where --runtime onnx writes and reuses its exports"
+    )
     p.add_argument("--max-batch-size", type=int, help="dynamic batching; 1 turns it off")
     p.add_argument("--max-wait-ms", type=float, help="how long a batch waits to fill (default 0)")
     p.add_argument("--max-sessions", type=int, help="concurrent StreamActions sessions")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field, ValidationError, model_validator
 
@@ -66,6 +66,14 @@ class ServerConfig(Strict):
         description="distinct instructions whose embeddings each model keeps",
     )
     device: str = "cpu"
+    runtime: Literal["auto", "torch", "onnx"] = Field(
+        "auto",
+        description="auto: what each model directory holds; onnx: a torch checkpoint is "
+        "served through an ONNX export made and parity-checked at load (needs export_cache)",
+    )
+    export_cache: Path | None = Field(
+        None, description="where runtime onnx writes (and reuses) exports of torch checkpoints"
+    )
     max_message_bytes: int = Field(64 << 20, ge=1024, description="both directions")
     max_tensor_elements: int = Field(1 << 24, ge=1)
     max_concurrent_rpcs: int = Field(
@@ -109,6 +117,8 @@ class ServerConfig(Strict):
                 f"auth_token_file: {self.auth_token_file} holds no token (only blank lines): "
                 "refusing to start without authentication"
             )
+        if self.export_cache is not None and self.runtime != "onnx":
+            raise ValueError("export_cache is only used with runtime onnx")
         if self.max_concurrent_rpcs > self.max_workers:
             raise ValueError(
                 f"max_concurrent_rpcs ({self.max_concurrent_rpcs}) exceeds max_workers "

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from xil_server.checkpoint import CONFIG_FILE, CheckpointError
 from xil_server.runtime.engine import PolicyEngine, load_engine
+from xil_server.serving import runtimes
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.service import PolicyServer
 
@@ -28,6 +29,8 @@ def default_model_dir() -> Path:
 
 
 def load_engine_for(path: Path, config: ServerConfig) -> PolicyEngine:
+    """``path`` in the configured runtime (``--runtime``, see :mod:`.runtimes`)."""
+    path = runtimes.resolve(Path(path), config.runtime, config.export_cache)
     return load_engine(path, config.device, config.threads, config.instruction_cache)
 
 
