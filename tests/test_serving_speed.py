@@ -20,11 +20,13 @@ from clients.client import PolicyClient
 from tests.conftest import SPEC, observation, tiny_config
 from xil import tensors
 from xil.v1 import policy_pb2 as pb
+from xil_server.normalization import Affine
 from xil_server.runtime.engine import load_engine
 from xil_server.samplers import make_plan, run_plan
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.metrics import Metrics
 from xil_server.serving.service import PolicyServer
+from xil_server.serving.validation import _bounds64, decode_window
 
 
 def inline_count(server: PolicyServer, model: str) -> float:
@@ -228,3 +230,21 @@ def test_model_sized_buffers_stay_in_the_heap_and_request_sized_ones_are_mapped(
         [sys.executable, "-c", MAPPED_PROBE], capture_output=True, text=True, check=True
     ).stdout.split("\n")
     assert out[:2] == ["2 False", "16 True"]
+
+
+def test_range_bounds_are_converted_once() -> None:
+    affine = Affine(np.array([1.0, -2.0], np.float32), np.array([0.5, 3.0], np.float32))
+    shift, scale = _bounds64(affine)
+    assert _bounds64(affine)[0] is shift
+    np.testing.assert_array_equal(scale, np.array([0.5, 3.0], np.float64))
+    # Still the same refusal: 1 + 1e4 * 0.5 is at the bound, a little more is beyond it.
+    spec = SPEC.model_copy(update={"observations": (SPEC.observations[0],)})
+    key = spec.observations[0]
+    bounds = {
+        key.name: Affine(np.zeros(key.shape, np.float32), np.full(key.shape, 0.5, np.float32))
+    }
+    ok = tensors.encode(np.full(key.shape, 5000.0, np.float32))
+    decode_window({key.name: ok}, spec, 1, 1 << 20, bounds)
+    far = tensors.encode(np.full(key.shape, 5001.0, np.float32))
+    with pytest.raises(Exception, match="beyond the bound"):
+        decode_window({key.name: far}, spec, 1, 1 << 20, bounds)

@@ -88,12 +88,26 @@ def _check_keys(received: Mapping[str, pb.Tensor], spec: PolicySpec) -> None:
         )
 
 
+_BOUNDS64: dict[int, tuple[Bounds, np.ndarray, np.ndarray]] = {}
+
+
+def _bounds64(bounds: Bounds) -> tuple[np.ndarray, np.ndarray]:
+    """``bounds``' shift and scale as float64, converted once per normalizer key rather than
+    on every request (keyed by identity; the entry holds the object, so an id is not reused
+    while it is cached)."""
+    entry = _BOUNDS64.get(id(bounds))
+    if entry is None or entry[0] is not bounds:
+        shift = np.asarray(bounds.shift, np.float64)
+        scale = np.asarray(bounds.scale, np.float64)
+        entry = _BOUNDS64[id(bounds)] = (bounds, shift, scale)
+    return entry[1], entry[2]
+
+
 def _check_range(name: str, array: np.ndarray, bounds: Bounds | None) -> None:
     """Refuse finite values the normalizer maps beyond MAX_NORMALIZED (float64: no overflow)."""
     if bounds is None or array.size == 0:
         return
-    shift = np.asarray(bounds.shift, np.float64)
-    scale = np.asarray(bounds.scale, np.float64)
+    shift, scale = _bounds64(bounds)
     normalized = np.abs((array.astype(np.float64) - shift) / scale)
     worst = float(normalized.max())
     if worst > MAX_NORMALIZED:
