@@ -216,20 +216,30 @@ for mib in (2, 16):
     buffer = np.ones(mib << 20, np.uint8)
     print(mib, libc.mallinfo2().hblkhd - before >= mib << 20)
     del buffer
+import threading
+kept = []
+thread = threading.Thread(target=lambda: kept.append(np.ones(1 << 18, np.uint8)))
+thread.start()
+thread.join()
+libc.malloc_stats()  # to stderr: one "Arena N:" block per arena
 """
 
 
 def test_model_sized_buffers_stay_in_the_heap_and_request_sized_ones_are_mapped() -> None:
     """The server's mmap threshold: a 2 MiB buffer (a camera model's activations at a small
     batch) comes from the heap, reused request after request without page faults; a 16 MiB
-    one (a near-limit request) is mapped, and returned to the system when freed. Its own
-    process: the threshold is process-wide. glibc only (mallinfo2)."""
+    one (a near-limit request) is mapped, and returned to the system when freed; every
+    thread allocates from one arena. Its own process: these settings are process-wide.
+    glibc only (mallinfo2, malloc_stats)."""
     if not sys.platform.startswith("linux") or ctypes.util.find_library("c") is None:
         pytest.skip("glibc's mallopt and mallinfo2 only")
-    out = subprocess.run(
+    probe = subprocess.run(
         [sys.executable, "-c", MAPPED_PROBE], capture_output=True, text=True, check=True
-    ).stdout.split("\n")
-    assert out[:2] == ["2 False", "16 True"]
+    )
+    assert probe.stdout.split("\n")[:2] == ["2 False", "16 True"]
+    # A thread's buffers come from the main arena too (no thread arena that trims and
+    # faults its memory in again on every request).
+    assert [line for line in probe.stderr.splitlines() if line.startswith("Arena ")] == ["Arena 0:"]
 
 
 def test_range_bounds_are_converted_once() -> None:

@@ -46,7 +46,8 @@ def load_models(config: ServerConfig) -> dict[str, PolicyEngine]:
     return {config.model_name or engine.meta.name: engine}
 
 
-M_MMAP_THRESHOLD = -3  # glibc mallopt parameter
+M_MMAP_THRESHOLD = -3  # glibc mallopt parameters
+M_ARENA_MAX = -8
 # 8 MiB, not less: a model's own buffers at small batches stay below it (a 128 px camera's
 # first convolution is 1 MiB at batch 1) and are reused from the heap; mapped, each would
 # cost its page faults again on every request (a threshold of 1 MiB made the two-camera
@@ -59,12 +60,19 @@ def return_large_buffers() -> bool:
     """Serve allocations of 8 MiB and more with their own mmap, returned to the system on
     free. glibc's default threshold rises after a large buffer is freed, so the next large
     request messages land in the heap, fragment it, and the server's resident memory grows
-    round after round of near-limit requests. A no-op (False) off glibc."""
+    round after round of near-limit requests.
+
+    Every thread allocates from the one main arena: with a fixed threshold glibc also stops
+    raising its trim threshold, and a thread arena (each RPC thread that runs a request
+    inline gets one) then hands its free top back and faults it in again on every request
+    (the two-camera model predicted 15-20% slower in an RPC thread than in the main
+    thread; with one arena, the same). A no-op (False) off glibc."""
     if not sys.platform.startswith("linux"):
         return False
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        return bool(libc.mallopt(M_MMAP_THRESHOLD, LARGE_BUFFER_BYTES))
+        one_arena = bool(libc.mallopt(M_ARENA_MAX, 1))
+        return bool(libc.mallopt(M_MMAP_THRESHOLD, LARGE_BUFFER_BYTES)) and one_arena
     except (OSError, AttributeError):  # musl and others have no mallopt
         return False
 
