@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -68,6 +68,12 @@ class SamplingPlan:
     @property
     def steps(self) -> int:
         return len(self.noise_level)
+
+    @cached_property
+    def coefficients32(self) -> dict[str, np.ndarray]:
+        """The per-step coefficients as float32 (S,), converted once per plan (make_plan
+        caches plans, so once per step count), not on every request."""
+        return {name: getattr(self, name).astype(np.float32) for name in _COEFFICIENTS}
 
 
 # --------------------------------------------------------------------------- BESO / EDM
@@ -255,7 +261,7 @@ def run_plan(
     ``bounds``: the normalized training range of the actions, (low (Da,), high (Da,)), used
     by plans that clip x0 (DDPM's clip_sample); the final sample is returned unclipped.
     """
-    c = {name: getattr(plan, name).astype(np.float32) for name in _COEFFICIENTS}
+    c = plan.coefficients32
     box = x0_box(plan, bounds)
     x = np.float32(plan.init_scale) * noise()
     for i in range(plan.steps):

@@ -217,8 +217,9 @@ class PolicyServicer:
             name: (self._unary(name, message_type, body), serialize)
             for name, (message_type, body) in unary.items()
         }
-        methods["StreamActions"] = (self.stream_actions, serialize)
-        return raw_handlers(SERVICE_NAME, methods)
+        return raw_handlers(
+            SERVICE_NAME, methods, {"StreamActions": (self.stream_actions, serialize)}
+        )
 
     @contextmanager
     def in_flight(self) -> Iterator[None]:
@@ -265,11 +266,11 @@ class PolicyServicer:
 
     def _unary(
         self, method: str, message_type: Any, body: Callable[[Any, grpc.ServicerContext], T]
-    ) -> Callable[[Iterator[bytes], grpc.ServicerContext], Iterator[T]]:
+    ) -> Callable[[Iterator[bytes], grpc.ServicerContext], T]:
         """The stream-shaped behavior of a unary method: read and parse its one message,
         run ``body``; a RequestError becomes the call's status. Counts every outcome."""
 
-        def behavior(requests: Iterator[bytes], context: grpc.ServicerContext) -> Iterator[T]:
+        def behavior(requests: Iterator[bytes], context: grpc.ServicerContext) -> T:
             try:
                 with self.threads.hold():
                     raw = self._first(requests, context, method)
@@ -284,13 +285,15 @@ class PolicyServicer:
                 error = self._internal(method, err)
                 self.metrics.responses.labels(method, error.code.name).inc()
                 context.abort(error.code, error.message)
-            self.metrics.responses.labels(method, "OK").inc()
-            return iter((result,))
+            self.metrics.child(self.metrics.responses, method, "OK").inc()
+            return result
 
         return behavior
 
     def _codec(self, model: str, start: float) -> None:
-        self.metrics.latency.labels(model, "codec").observe(time.perf_counter() - start)
+        self.metrics.child(self.metrics.latency, model, "codec").observe(
+            time.perf_counter() - start
+        )
 
     # ------------------------------------------------------------------ RPCs
 
@@ -368,7 +371,7 @@ class _Stream:
         try:
             request = parse(pb.StreamRequest, raw, "StreamActions", servicer.request_limit)
             response = self._dispatch(request)
-            servicer.metrics.responses.labels("StreamActions", "OK").inc()
+            servicer.metrics.child(servicer.metrics.responses, "StreamActions", "OK").inc()
             return response
         except RequestError as err:
             error = err
