@@ -13,13 +13,10 @@ Output directory::
 from __future__ import annotations
 
 import copy
-import ctypes
-import ctypes.util
 import hashlib
 import json
 import math
 import subprocess
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -33,31 +30,23 @@ from safetensors.torch import load_file, save_file
 from training.config import TrainConfig
 from training.dataset import DemoDataset
 from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, save_checkpoint
+from xil_server.memory import M_MMAP_THRESHOLD, mallopt
 from xil_server.normalization import Normalizer
 from xil_server.policy import Policy
 
 STATE_TENSORS = "trainer_state.safetensors"
 STATE_JSON = "trainer_state.json"
-M_MMAP_THRESHOLD = -3  # glibc mallopt parameter
 
 
 def keep_large_buffers() -> bool:
     """Let glibc keep freed activation buffers in the heap for the next step.
 
     By default glibc serves allocations above a few MiB with fresh ``mmap`` and returns them
-    on free, so every training step page-faults its large activations in again. Measured at
-    batch 256: Mamba 2.43 -> 1.16 s per step, Transformer 0.33 -> 0.26 s. The cost is that
-    freed memory stays with the process, which a training process wants anyway. A no-op
+    on free, so every training step page-faults its large activations in again. The cost is
+    that freed memory stays with the process, which a training process wants anyway. A no-op
     (False) off glibc.
     """
-    if not sys.platform.startswith("linux"):
-        return False
-    name = ctypes.util.find_library("c")
-    try:
-        libc = ctypes.CDLL(name or "libc.so.6")
-        return bool(libc.mallopt(M_MMAP_THRESHOLD, 1 << 30))
-    except (OSError, AttributeError):  # musl and others have no mallopt
-        return False
+    return mallopt((M_MMAP_THRESHOLD, 1 << 30))
 
 
 class EMA:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import logging
 import os
 import signal
@@ -13,6 +11,7 @@ import time
 from pathlib import Path
 
 from xil_server.checkpoint import CONFIG_FILE, CheckpointError
+from xil_server.memory import M_ARENA_MAX, M_MMAP_THRESHOLD, mallopt
 from xil_server.runtime.engine import PolicyEngine, load_engine
 from xil_server.serving import runtimes
 from xil_server.serving.config import ServerConfig
@@ -46,13 +45,11 @@ def load_models(config: ServerConfig) -> dict[str, PolicyEngine]:
     return {config.model_name or engine.meta.name: engine}
 
 
-M_MMAP_THRESHOLD = -3  # glibc mallopt parameters
-M_ARENA_MAX = -8
 # 8 MiB, not less: a model's own buffers at small batches stay below it (a 128 px camera's
 # first convolution is 1 MiB at batch 1) and are reused from the heap; mapped, each would
-# cost its page faults again on every request (a threshold of 1 MiB made the two-camera
-# model 40% slower per prediction, benchmarks/serve_overhead.py). Near-limit requests
-# (16 MiB in benchmarks.load --hostile, 64 MiB by default) are mapped and returned.
+# cost its page faults again on every request (benchmarks/serve_overhead.py shows it for
+# the two-camera model). Near-limit requests (16 MiB in benchmarks.load --hostile, 64 MiB by
+# default) are mapped and returned.
 LARGE_BUFFER_BYTES = 8 << 20
 
 
@@ -64,17 +61,9 @@ def return_large_buffers() -> bool:
 
     Every thread allocates from the one main arena: with a fixed threshold glibc also stops
     raising its trim threshold, and a thread arena (each RPC thread that runs a request
-    inline gets one) then hands its free top back and faults it in again on every request
-    (the two-camera model predicted 15-20% slower in an RPC thread than in the main
-    thread; with one arena, the same). A no-op (False) off glibc."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        one_arena = bool(libc.mallopt(M_ARENA_MAX, 1))
-        return bool(libc.mallopt(M_MMAP_THRESHOLD, LARGE_BUFFER_BYTES)) and one_arena
-    except (OSError, AttributeError):  # musl and others have no mallopt
-        return False
+    inline gets one) then hands its free top back and faults it in again on every request.
+    A no-op (False) off glibc."""
+    return mallopt((M_ARENA_MAX, 1), (M_MMAP_THRESHOLD, LARGE_BUFFER_BYTES))
 
 
 def serve(config: ServerConfig, ready_file: Path | None = None) -> None:
