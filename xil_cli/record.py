@@ -21,14 +21,16 @@ from xil_server.checkpoint import CONFIG_FILE, CheckpointError, CheckpointMeta, 
 
 def git_commit() -> str | None:
     """The repository's HEAD commit (with ``-dirty`` for uncommitted changes), None outside
-    a git checkout."""
+    a git checkout. Changes under ``results/`` do not count: they are what the commands
+    write, not code that changes what is measured (one benchmark's file written before the
+    next benchmark runs would otherwise mark the second dirty)."""
     root = Path(__file__).resolve().parents[1]
     try:
         head = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
         ).stdout.strip()
         status = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!results"],
             cwd=root, capture_output=True, text=True, check=True,
         ).stdout  # fmt: skip
     except (OSError, subprocess.CalledProcessError):
