@@ -25,8 +25,7 @@ from clients.libero import suite as ls
 from clients.sim.runner import (
     Episode,
     RunOptions,
-    model_report,
-    per_episode,
+    episode_report,
     print_summary,
     run_episodes,
     summarize,
@@ -183,19 +182,17 @@ def evaluate_suite(cfg: SuiteConfig, progress: bool = True) -> dict[str, Any]:
     rows = per_task(tasks, results)
     for result in results:
         result["task"] = int(result["task"])  # the runner's task key is a string
-    return {
-        **summarize(results),
-        "suite": cfg.suite,
-        "suite_average": float(np.mean([r["success_rate"] for r in rows])),
-        "horizon": horizon,
-        "per_task": rows,
-        "denoising_steps": cfg.denoising_steps or info.default_denoising_steps,
-        "model": model_report(info),
-        "observations": observations.to_dict(),
-        "config": cfg.to_report(),
-        "seconds": time.perf_counter() - start,
-        "per_episode": per_episode(results),
-    }
+    return episode_report(
+        results,
+        info,
+        cfg,
+        observations,
+        start,
+        suite=cfg.suite,
+        suite_average=float(np.mean([r["success_rate"] for r in rows])),
+        horizon=horizon,
+        per_task=rows,
+    )
 
 
 def task_table(report: dict[str, Any], latency: bool = True, average: str = "") -> list[str]:

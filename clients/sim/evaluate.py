@@ -29,10 +29,8 @@ from clients.sim.pointcloud import PointCloudConfig
 from clients.sim.runner import (
     Episode,
     RunOptions,
-    model_report,
-    per_episode,
+    episode_report,
     run_episodes,
-    summarize,
 )
 from clients.sim.runner import print_summary as print_report
 from clients.sim.runner import run_episode as run_session
@@ -110,15 +108,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         options = env_options(info, cfg)
         sim = RobosuiteSim(cfg.task, cfg.horizon, options)
         episodes = run_episodes(client, sim, cfg.episode_list(), cfg, progress)
-    return {
-        **summarize(episodes),
-        "denoising_steps": cfg.denoising_steps or info.default_denoising_steps,
-        "model": model_report(info),
-        "observations": options.to_dict(),
-        "config": cfg.to_report(),
-        "seconds": time.perf_counter() - start,
-        "per_episode": per_episode(episodes),
-    }
+    return episode_report(episodes, info, cfg, options, start)
 
 
 def print_summary(report: dict[str, Any]) -> None:

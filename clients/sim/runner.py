@@ -271,6 +271,30 @@ def per_episode(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [{k: v for k, v in e.items() if k != "latencies_ms"} for e in episodes]
 
 
+def episode_report(
+    episodes: list[dict[str, Any]],
+    info: Any,
+    cfg: Any,
+    observations: Any,
+    start: float,
+    **extra: Any,
+) -> dict[str, Any]:
+    """The report of one evaluation, for either simulator: the statistics, ``extra`` (a
+    suite's own fields), the served model (``info``: a PolicyInfo), the observations it was
+    given (``observations.to_dict()``), the configuration (``cfg.to_report()``), the wall
+    time since ``start`` (perf_counter) and every episode."""
+    return {
+        **summarize(episodes),
+        **extra,
+        "denoising_steps": cfg.denoising_steps or info.default_denoising_steps,
+        "model": model_report(info),
+        "observations": observations.to_dict(),
+        "config": cfg.to_report(),
+        "seconds": time.perf_counter() - start,
+        "per_episode": per_episode(episodes),
+    }
+
+
 def print_summary(
     report: dict[str, Any],
     scope: list[tuple[str, str]],
