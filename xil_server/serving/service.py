@@ -254,9 +254,7 @@ class PolicyServicer:
                 grpc.StatusCode.UNAVAILABLE, "the server is draining: retry elsewhere"
             )
 
-    def _first(
-        self, requests: Iterator[bytes], context: grpc.ServicerContext, method: str
-    ) -> bytes | None:
+    def _first(self, requests: Iterator[bytes], context: grpc.ServicerContext) -> bytes | None:
         return first_message(requests, context, self.watchdog, self.config.first_message_s)
 
     def _internal(self, method: str, err: Exception) -> RequestError:
@@ -273,7 +271,7 @@ class PolicyServicer:
         def behavior(requests: Iterator[bytes], context: grpc.ServicerContext) -> T:
             try:
                 with self.threads.hold():
-                    raw = self._first(requests, context, method)
+                    raw = self._first(requests, context)
                     request = parse(message_type, raw, method, self.request_limit)
                     result = body(request, context)
             except RequestError as err:
@@ -337,7 +335,7 @@ class PolicyServicer:
         try:
             with self.threads.hold(), self.in_flight():
                 self._refuse_if_draining()
-                first = self._first(requests, context, "StreamActions")
+                first = self._first(requests, context)
                 if first is None:
                     return  # the client closed without sending anything
                 sid = self.sessions.open(context)

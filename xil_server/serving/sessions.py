@@ -12,7 +12,7 @@ import grpc
 import numpy as np
 
 from xil.v1 import policy_pb2 as pb
-from xil_server.serving.validation import RequestError, invalid
+from xil_server.serving.validation import RequestError, echo, invalid
 
 
 def chunk_generator(seed: int, frame_index: int) -> np.random.Generator:
@@ -64,7 +64,7 @@ class Session:
         gives each chunk :func:`chunk_generator` (seed, frame_index)."""
         if frame_options.model and frame_options.model != self.model:
             raise invalid(
-                f"frame options.model {frame_options.model[:64]!r} differs from the session's "
+                f"frame options.model {echo(frame_options.model)} differs from the session's "
                 f"model {self.model!r}: a session serves one model (send a reset to change it)"
             )
         steps = None
