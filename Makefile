@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 PORT ?= 50051
 EPISODES ?= 20
 
-.PHONY: install libero demo test lint pytest proto bench clean
+.PHONY: install libero peers demo test lint pytest proto bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,18 @@ $(LIBERO_STAMP): clients/libero/requirements.txt
 
 libero: $(LIBERO_STAMP)
 
+# Other projects' real clients (openpi-client, tritonclient) in their own venv, with no code of
+# this project on their path: the tests drive `xil serve` with them exactly as their users do.
+PEERS_VENV ?= .venv-peers
+PEERS_STAMP := $(PEERS_VENV)/.installed
+
+$(PEERS_STAMP): clients/peers/requirements.txt
+	$(PYTHON) -m venv $(PEERS_VENV)
+	$(PEERS_VENV)/bin/python -m pip install -q -r clients/peers/requirements.txt
+	touch $@
+
+peers: $(PEERS_STAMP)
+
 demo: install
 	$(PY) scripts/demo.py --port $(PORT) --episodes $(EPISODES)
 
@@ -41,6 +53,7 @@ test: lint pytest
 # with the reason in pytest's summary, and the rest still runs.
 pytest: install
 	$(MAKE) libero || echo "make libero failed: tests/test_libero.py will be skipped"
+	$(MAKE) peers || echo "make peers failed: the openpi-client and tritonclient tests will be skipped"
 	$(PY) -m pytest -q
 
 lint: install
@@ -60,4 +73,4 @@ bench: install
 	$(PY) -m benchmarks.render
 
 clean:
-	rm -rf $(VENV) $(LIBERO_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(LIBERO_VENV) $(PEERS_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

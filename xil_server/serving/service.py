@@ -11,9 +11,10 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from concurrent import futures
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import grpc
@@ -43,6 +44,7 @@ from xil_server.serving.config import ConfigError, ServerConfig
 from xil_server.serving.metrics import Metrics
 from xil_server.serving.sessions import Session, SessionRegistry
 from xil_server.serving.validation import (
+    Received,
     RequestError,
     decode_frame,
     decode_window,
@@ -71,6 +73,43 @@ def language_metadata(language: LanguageConfig | None) -> dict[str, str]:
     if isinstance(language, TaskEmbeddingConfig):
         out["language.instructions"] = json.dumps(list(language.instructions))
     return out
+
+
+@dataclass(frozen=True)
+class Caller:
+    """Who waits for a request, whatever door it came through: when it stops waiting
+    (monotonic time; None: never) and whether it is still there (a closed connection or a
+    cancelled call cancels its queued job)."""
+
+    deadline: float | None
+    alive: Callable[[], bool]
+
+    @classmethod
+    def of(cls, context: grpc.ServicerContext) -> Caller:
+        remaining = context.time_remaining()
+        deadline = time.monotonic() + remaining if remaining is not None else None
+        return cls(deadline, context.is_active)
+
+    @classmethod
+    def within(cls, seconds: float, alive: Callable[[], bool] = lambda: True) -> Caller:
+        return cls(time.monotonic() + seconds, alive)
+
+
+@dataclass(frozen=True)
+class Answer:
+    """One served chunk: actions (chunk_length, action_dim) float32 in the robot's units,
+    finite and within the action range (the batcher refuses anything else)."""
+
+    actions: np.ndarray
+    denoising_steps: int
+    inference_ms: float
+
+    def chunk(self) -> pb.ActionChunk:
+        return pb.ActionChunk(
+            actions=tensors.encode(self.actions),
+            denoising_steps=self.denoising_steps,
+            inference_ms=self.inference_ms,
+        )
 
 
 class ModelHandle:
@@ -127,6 +166,21 @@ class ModelHandle:
         except StepRangeError as err:
             raise RequestError(grpc.StatusCode.OUT_OF_RANGE, str(err)) from None
 
+    def run(
+        self,
+        window: dict[str, np.ndarray],
+        steps: int | None,
+        rng: np.random.Generator,
+        caller: Caller,
+        instruction: str = "",
+    ) -> Answer:
+        """Queue one request and wait for it, within the caller's deadline and while it is
+        there (a cancel or a passed deadline also cancels the queued job)."""
+        steps = self.check_steps(steps)
+        job = Job(window, steps, rng, caller.deadline, self.check_instruction(instruction))
+        result = wait_result(self.batcher.submit(job), caller.deadline, caller.alive, self.name)
+        return Answer(result.actions, job.steps, result.inference_ms)
+
     def predict(
         self,
         window: dict[str, np.ndarray],
@@ -135,19 +189,9 @@ class ModelHandle:
         context: grpc.ServicerContext | None,
         instruction: str = "",
     ) -> pb.ActionChunk:
-        """Queue one request and wait for it, within the call's deadline and while its
-        client is there (a cancel or a passed deadline also cancels the queued job)."""
-        remaining = context.time_remaining() if context is not None else WARM_UP_S
-        deadline = time.monotonic() + remaining if remaining is not None else None
-        steps = self.check_steps(steps)
-        job = Job(window, steps, rng, deadline, self.check_instruction(instruction))
-        alive = context.is_active if context is not None else (lambda: True)
-        result = wait_result(self.batcher.submit(job), deadline, alive, self.name)
-        return pb.ActionChunk(
-            actions=tensors.encode(result.actions),
-            denoising_steps=job.steps,
-            inference_ms=result.inference_ms,
-        )
+        """:meth:`run` for a gRPC call (or, without a context, the warm-up)."""
+        caller = Caller.of(context) if context is not None else Caller.within(WARM_UP_S)
+        return self.run(window, steps, rng, caller, instruction).chunk()
 
     def warm_up(self) -> None:
         """One request at the default step count, so the first client pays no start-up cost."""
@@ -309,25 +353,65 @@ class PolicyServicer:
     def predict(
         self, request: pb.PredictRequest, context: grpc.ServicerContext
     ) -> pb.PredictResponse:
+        opts = request.options
+        answer = self.infer(
+            opts.model,
+            request.observations,
+            Caller.of(context),
+            steps=opts.denoising_steps if opts.HasField("denoising_steps") else None,
+            seed=opts.seed if opts.HasField("seed") else None,
+            instruction=request.instruction,
+        )
+        return pb.PredictResponse(chunk=answer.chunk())
+
+    # ------------------------------------------------------------------ other doors
+
+    @contextmanager
+    def call(self, method: str) -> Iterator[None]:
+        """One request from a door other than xil.v1 (openpi's websocket, the Open
+        Inference Protocol), counted per outcome under ``method`` in the same metrics. A
+        RequestError passes through; any other error is logged (rate-limited) and becomes
+        an INTERNAL RequestError, so every door answers it the same way."""
+        try:
+            yield
+        except RequestError as err:
+            self.metrics.responses.labels(method, err.code.name).inc()
+            raise
+        except Exception as err:
+            error = self._internal(method, err)
+            self.metrics.responses.labels(method, error.code.name).inc()
+            raise error from None
+        self.metrics.child(self.metrics.responses, method, "OK").inc()
+
+    def infer(
+        self,
+        model: str,
+        observations: Mapping[str, Received],
+        caller: Caller,
+        steps: int | None = None,
+        seed: int | None = None,
+        instruction: str = "",
+    ) -> Answer:
+        """What every door's predict comes down to: the same checks (keys, dtypes, shapes,
+        finite and bounded values, step range, instruction), limits, drain, batching and
+        metrics as ``Predict``, with ``observations`` shaped as Predict takes them
+        ((obs_history, *frame), or *frame with a history of 1). Raises RequestError."""
         with self.in_flight():
             self._refuse_if_draining()
             with self.work.hold():
                 start = time.perf_counter()
-                handle = self.model(request.options.model)
+                handle = self.model(model)
                 engine = handle.engine
                 window = decode_window(
-                    request.observations,
+                    observations,
                     engine.spec,
                     engine.config.obs_history,
                     self.config.max_tensor_elements,
                     engine.normalizer.observations,
                 )
-                opts = request.options
-                steps = opts.denoising_steps if opts.HasField("denoising_steps") else None
-                rng = np.random.default_rng(opts.seed if opts.HasField("seed") else None)
+                rng = np.random.default_rng(seed)
                 self._codec(handle.name, start)
-                chunk = handle.predict(window, steps, rng, context, request.instruction)
-                return pb.PredictResponse(chunk=chunk)
+                return handle.run(window, steps, rng, caller, instruction)
 
     def stream_actions(
         self, requests: Iterator[bytes], context: grpc.ServicerContext

@@ -30,6 +30,11 @@ MAX_ECHO_ITEMS = 3  # client keys named in one message
 MAX_NORMALIZED = 1e4
 
 
+# What a door hands over per key: a wire tensor (xil.v1) or an array another door decoded
+# (openpi's msgpack, the Open Inference Protocol's raw contents). Both get the same checks.
+Received = pb.Tensor | np.ndarray
+
+
 class RequestError(Exception):
     def __init__(self, code: grpc.StatusCode, message: str) -> None:
         message = truncate(message, MAX_MESSAGE_CHARS)
@@ -68,7 +73,7 @@ def _describe(spec: ObservationSpec, lead: tuple[int, ...] = ()) -> str:
     return f"{spec.dtype} {list(lead + spec.shape)}"
 
 
-def _check_keys(received: Mapping[str, pb.Tensor], spec: PolicySpec) -> None:
+def _check_keys(received: Mapping[str, Received], spec: PolicySpec) -> None:
     expected = [o.name for o in spec.observations]
     takes = f"the policy takes exactly: {', '.join(expected)}"
     # Unknown keys first, by count: a request with a million keys is refused without
@@ -120,9 +125,17 @@ def _check_range(name: str, array: np.ndarray, bounds: Bounds | None) -> None:
         )
 
 
-def _decode(name: str, msg: pb.Tensor, spec: ObservationSpec, max_elements: int) -> np.ndarray:
+def _decode(name: str, msg: Received, spec: ObservationSpec, max_elements: int) -> np.ndarray:
     try:
-        array = tensors.decode(msg, f"observation {name!r}", max_elements)
+        if isinstance(msg, np.ndarray):
+            array = msg
+            if array.size > max_elements:
+                raise tensors.TensorTooLarge(
+                    f"observation {name!r}: {array.size} elements exceed the limit of "
+                    f"{max_elements}"
+                )
+        else:
+            array = tensors.decode(msg, f"observation {name!r}", max_elements)
     except tensors.TensorTooLarge as err:
         raise RequestError(grpc.StatusCode.RESOURCE_EXHAUSTED, str(err)) from None
     except tensors.TensorError as err:
@@ -138,13 +151,14 @@ def _decode(name: str, msg: pb.Tensor, spec: ObservationSpec, max_elements: int)
 
 
 def decode_window(
-    received: Mapping[str, pb.Tensor],
+    received: Mapping[str, Received],
     spec: PolicySpec,
     history: int,
     max_elements: int,
     bounds: Mapping[str, Bounds] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Predict: each tensor is (history, *frame) or, with history 1, *frame -> (1, T, *frame).
+    """Predict: each tensor (or array) is (history, *frame) or, with history 1, *frame
+    -> (1, T, *frame).
     ``bounds``: the normalizer's maps by key (values beyond MAX_NORMALIZED are refused)."""
     _check_keys(received, spec)
     out = {}
@@ -164,12 +178,12 @@ def decode_window(
 
 
 def decode_frame(
-    received: Mapping[str, pb.Tensor],
+    received: Mapping[str, Received],
     spec: PolicySpec,
     max_elements: int,
     bounds: Mapping[str, Bounds] | None = None,
 ) -> dict[str, np.ndarray]:
-    """StreamActions: each tensor is exactly one frame, *frame."""
+    """StreamActions: each tensor (or array) is exactly one frame, *frame."""
     _check_keys(received, spec)
     out = {}
     for o in spec.observations:
