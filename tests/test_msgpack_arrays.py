@@ -54,7 +54,7 @@ def test_malformed_arrays_are_refused_with_the_reason(tagged: dict, error: str) 
 
 def test_the_element_limit_is_checked_before_the_data() -> None:
     tagged = {b"__ndarray__": True, b"dtype": "<f4", b"shape": [1 << 20, 1 << 20], b"data": b""}
-    with pytest.raises(TensorTooLarge, match="exceeds the limit"):
+    with pytest.raises(TensorTooLarge, match="exceed the limit"):
         m.unpackb(msgpack.packb(tagged), max_elements=1000)
 
 

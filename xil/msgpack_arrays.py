@@ -19,7 +19,7 @@ from typing import Any, BinaryIO
 import msgpack
 import numpy as np
 
-from xil.tensors import DTYPES, MAX_RANK, TensorError, TensorTooLarge
+from xil.tensors import DTYPES, TensorError, check_shape, from_bytes
 
 ARRAY = b"__ndarray__"
 SCALAR = b"__npgeneric__"
@@ -61,18 +61,9 @@ def _shape(value: Any, where: str, max_elements: int) -> tuple[int, ...]:
         isinstance(d, int) and not isinstance(d, bool) for d in value
     ):
         raise TensorError(f"{where}: shape {value!r} is not a list of integers")
-    if len(value) > MAX_RANK:
-        raise TensorError(f"{where}: rank {len(value)} exceeds the maximum of {MAX_RANK}")
-    if any(d < 0 for d in value):
-        raise TensorError(f"{where}: negative dimension in shape {list(value)}")
-    count = 1
-    for d in value:
-        count *= d
-    if count > max_elements or any(d > max_elements for d in value):
-        raise TensorTooLarge(
-            f"{where}: shape {list(value)} exceeds the limit of {max_elements} elements"
-        )
-    return tuple(value)
+    shape = tuple(value)
+    check_shape(shape, where, max_elements)
+    return shape
 
 
 def _array(obj: dict[Any, Any], max_elements: int) -> np.ndarray:
@@ -82,16 +73,8 @@ def _array(obj: dict[Any, Any], max_elements: int) -> np.ndarray:
     data = obj.get(b"data")
     if not isinstance(data, bytes):
         raise TensorError(f"{where}: data is {type(data).__name__}, expected bytes")
-    expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-    if len(data) != expected:
-        raise TensorError(
-            f"{where}: {len(data)} data bytes do not match shape {list(shape)} of "
-            f"{dtype.name} ({expected} bytes expected)"
-        )
-    # Native byte order, read-only: the caller gets what it would have built itself.
-    return (
-        np.frombuffer(data, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="), copy=False)
-    )
+    # Native byte order: the caller gets what it would have built itself.
+    return from_bytes(data, dtype, shape, where).astype(dtype.newbyteorder("="), copy=False)
 
 
 def _scalar(obj: dict[Any, Any]) -> np.generic:

@@ -37,12 +37,9 @@ def encode(array: np.ndarray | float | int) -> pb.Tensor:
     return pb.Tensor(dtype=name, shape=arr.shape, data=arr.tobytes())
 
 
-def decode(msg: pb.Tensor, name: str = "tensor", max_elements: int = 1 << 26) -> np.ndarray:
-    """Decode ``msg`` into a read-only array; ``name`` is used in error messages."""
-    dtype = DTYPES.get(msg.dtype)
-    if dtype is None:
-        raise TensorError(f"{name}: unknown dtype {msg.dtype!r}; supported: {', '.join(DTYPES)}")
-    shape = tuple(int(d) for d in msg.shape)
+def check_shape(shape: tuple[int, ...], name: str, max_elements: int) -> int:
+    """The element count of ``shape``, or a TensorError naming what is wrong with it
+    (rank, a negative dimension, too many elements: TensorTooLarge)."""
     if len(shape) > MAX_RANK:
         raise TensorError(f"{name}: rank {len(shape)} exceeds the maximum of {MAX_RANK}")
     if any(d < 0 for d in shape):
@@ -59,17 +56,32 @@ def decode(msg: pb.Tensor, name: str = "tensor", max_elements: int = 1 << 26) ->
             f"{name}: shape {list(shape)} has a dimension beyond the limit of {max_elements} "
             "(no tensor of that shape can be represented)"
         )
-    expected = count * dtype.itemsize
-    data = msg.data  # read once: each read of a bytes field can copy the whole payload
+    return count
+
+
+def from_bytes(data: bytes, dtype: np.dtype, shape: tuple[int, ...], name: str) -> np.ndarray:
+    """A read-only array over ``data``, whose length must match ``shape`` x ``dtype``."""
+    expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
     if len(data) != expected:
         raise TensorError(
             f"{name}: {len(data)} data bytes do not match shape {list(shape)} of "
-            f"{msg.dtype} ({expected} bytes expected)"
+            f"{dtype.name} ({expected} bytes expected)"
         )
     try:
         return np.frombuffer(data, dtype=dtype).reshape(shape)
     except ValueError as err:  # a shape numpy cannot represent, whatever its byte count
         raise TensorError(f"{name}: shape {list(shape)} cannot be represented ({err})") from None
+
+
+def decode(msg: pb.Tensor, name: str = "tensor", max_elements: int = 1 << 26) -> np.ndarray:
+    """Decode ``msg`` into a read-only array; ``name`` is used in error messages."""
+    dtype = DTYPES.get(msg.dtype)
+    if dtype is None:
+        raise TensorError(f"{name}: unknown dtype {msg.dtype!r}; supported: {', '.join(DTYPES)}")
+    shape = tuple(int(d) for d in msg.shape)
+    check_shape(shape, name, max_elements)
+    # msg.data read once: each read of a bytes field can copy the whole payload
+    return from_bytes(msg.data, dtype, shape, name)
 
 
 def encode_map(arrays: dict[str, np.ndarray]) -> dict[str, pb.Tensor]:
