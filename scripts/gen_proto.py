@@ -1,7 +1,7 @@
 """Generate the Python stubs of protos/ into a directory (default: the repository root).
 
 `make proto` runs it; tests/test_proto.py runs it into a temporary directory and checks
-that the committed stubs in xil/v1/ are byte-identical, so they cannot drift from the .proto.
+that the committed stubs (xil/v1/, xil/inference/) are byte-identical, so they cannot drift from the .proto.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 from grpc_tools import protoc
 
 ROOT = Path(__file__).resolve().parent.parent
-PROTOS = ["xil/v1/policy.proto"]
+PROTOS = ["xil/v1/policy.proto", "xil/inference/open_inference_grpc.proto"]
 
 
 def generate(out: Path) -> None:

@@ -21,3 +21,29 @@ def test_stubs_match_fresh_generation(tmp_path: Path) -> None:
         assert committed.read_bytes() == (tmp_path / rel).read_bytes(), (
             f"{rel} differs from a fresh generation of protos/: run `make proto`"
         )
+
+
+def test_open_inference_protocol_stubs_are_generated_and_keep_the_upstream_names(
+    tmp_path: Path,
+) -> None:
+    # The drift test above covers every generated file; this one checks the Open Inference
+    # Protocol is among them, and under the names tritonclient calls (package `inference`).
+    generate(tmp_path)
+    stubs = {p.name for p in (tmp_path / "xil" / "inference").glob("*.py*")}
+    assert stubs == {
+        "open_inference_grpc_pb2.py",
+        "open_inference_grpc_pb2.pyi",
+        "open_inference_grpc_pb2_grpc.py",
+    }
+    from xil.inference import open_inference_grpc_pb2 as oip
+
+    service = oip.DESCRIPTOR.services_by_name["GRPCInferenceService"]
+    assert service.full_name == "inference.GRPCInferenceService"
+    assert [m.name for m in service.methods] == [
+        "ServerLive",
+        "ServerReady",
+        "ModelReady",
+        "ServerMetadata",
+        "ModelMetadata",
+        "ModelInfer",
+    ]
