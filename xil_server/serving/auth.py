@@ -1,15 +1,16 @@
 """Bearer-token authentication as a server interceptor.
 
 Clients send ``authorization: Bearer <token>`` metadata. Health checks and reflection stay
-open, so load balancers and grpcurl work without a token; every PolicyService method needs
-one. The decision is made from the call's metadata, before the call is handed a thread or
+open, so load balancers and grpcurl work without a token, and so do the methods the server
+names in ``open_methods`` (the Open Inference Protocol's ServerLive and ServerReady); every
+PolicyService method needs one. The decision is made from the call's metadata, before the call is handed a thread or
 its message is read (gRPC runs interceptors when the call arrives).
 """
 
 from __future__ import annotations
 
 import hmac
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from typing import Any
 
 import grpc
@@ -25,9 +26,15 @@ def _token(metadata: Any) -> str | None:
 
 
 class TokenAuthInterceptor(grpc.ServerInterceptor):
-    def __init__(self, tokens: frozenset[str], on_refusal: Callable[[str], None]) -> None:
+    def __init__(
+        self,
+        tokens: frozenset[str],
+        on_refusal: Callable[[str], None],
+        open_methods: Collection[str] = (),
+    ) -> None:
         self.tokens = tokens
         self.on_refusal = on_refusal
+        self.open_methods = frozenset(open_methods)
 
     def _valid(self, token: str | None) -> bool:
         # Constant-time comparison against every accepted token.
@@ -38,7 +45,7 @@ class TokenAuthInterceptor(grpc.ServerInterceptor):
     def intercept_service(self, continuation, handler_call_details):
         method = handler_call_details.method
         handler = continuation(handler_call_details)
-        if handler is None or method.startswith(OPEN_PREFIXES):
+        if handler is None or method.startswith(OPEN_PREFIXES) or method in self.open_methods:
             return handler
         token = _token(handler_call_details.invocation_metadata)
         if self._valid(token):

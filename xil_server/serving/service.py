@@ -208,9 +208,10 @@ class ModelHandle:
             raise CheckpointError(f"model {self.name!r}: the warm-up actions are not finite")
 
 
-def request_limit(models: Iterable[ModelHandle]) -> int:
+def request_limit(models: Iterable[ModelHandle], rows: int = 1) -> int:
     """Bytes a request may have: twice the largest observation window any served model
-    takes, plus 1 MiB for the instruction, options and framing."""
+    takes (times ``rows`` for a door that sends several in one request), plus 1 MiB for the
+    instruction, options and framing."""
     largest = 0
     for handle in models:
         frame = sum(
@@ -218,7 +219,7 @@ def request_limit(models: Iterable[ModelHandle]) -> int:
             for o in handle.engine.spec.observations
         )
         largest = max(largest, frame * handle.engine.config.obs_history)
-    return 2 * largest + (1 << 20)
+    return 2 * largest * rows + (1 << 20)
 
 
 class PolicyServicer:
@@ -258,7 +259,7 @@ class PolicyServicer:
             "Predict": (pb.PredictRequest, self.predict),
         }
         methods: dict[str, tuple[Callable[..., Any], Callable[[Any], bytes]]] = {
-            name: (self._unary(name, message_type, body), serialize)
+            name: (self.unary(name, message_type, body), serialize)
             for name, (message_type, body) in unary.items()
         }
         return raw_handlers(
@@ -306,21 +307,31 @@ class PolicyServicer:
         self.refusals.warning("%s: internal error %s: %s", method, type(err).__name__, err)
         return RequestError(grpc.StatusCode.INTERNAL, f"internal error: {type(err).__name__}")
 
-    def _unary(
-        self, method: str, message_type: Any, body: Callable[[Any, grpc.ServicerContext], T]
+    def unary(
+        self,
+        method: str,
+        message_type: Any,
+        body: Callable[[Any, grpc.ServicerContext], T],
+        limit: int | None = None,
     ) -> Callable[[Iterator[bytes], grpc.ServicerContext], T]:
-        """The stream-shaped behavior of a unary method: read and parse its one message,
-        run ``body``; a RequestError becomes the call's status. Counts every outcome."""
+        """The stream-shaped behavior of a unary method (of any service on this server):
+        read and parse its one message (at most ``limit`` bytes, by default
+        ``request_limit``), run ``body``; a RequestError becomes the call's status. Counts
+        every outcome under ``method``."""
+        limit = self.request_limit if limit is None else limit
 
         def behavior(requests: Iterator[bytes], context: grpc.ServicerContext) -> T:
             try:
                 with self.threads.hold():
                     raw = self._first(requests, context)
-                    request = parse(message_type, raw, method, self.request_limit)
+                    request = parse(message_type, raw, method, limit)
                     result = body(request, context)
             except RequestError as err:
                 self.metrics.responses.labels(method, err.code.name).inc()
-                if err.code == grpc.StatusCode.INVALID_ARGUMENT and "valid xil" in err.message:
+                if (
+                    err.code == grpc.StatusCode.INVALID_ARGUMENT
+                    and " is not a valid " in err.message
+                ):
                     self.refusals.warning("%s from %s: %s", method, context.peer(), err.message)
                 context.abort(err.code, err.message)
             except Exception as err:
@@ -535,6 +546,10 @@ class PolicyServer:
         if default not in self.models:
             raise ValueError(f"default_model {default!r} is not among {sorted(self.models)}")
         self.servicer = PolicyServicer(self.models, default, config, self.metrics, self.sessions)
+        from xil_server.doors import oip  # (imported here: the door imports this module)
+
+        # The Open Inference Protocol (KServe v2 / Triton) on the same port: xil_server/doors/oip.py
+        self.oip = oip.OpenInferenceDoor(self.servicer, self.health)
         # No maximum_concurrent_rpcs: grpcio would count calls from their arrival, before
         # authentication and before their message (calls.py); the servicer limits instead.
         self.executor = futures.ThreadPoolExecutor(
@@ -549,10 +564,11 @@ class PolicyServer:
                 ("grpc.so_reuseport", 0),
             ],
         )
-        self.server.add_generic_rpc_handlers((self.servicer.handlers(),))
+        self.server.add_generic_rpc_handlers((self.servicer.handlers(), *self.oip.handlers()))
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection(
-            (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server
+            (SERVICE_NAME, oip.SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME),
+            self.server,
         )
         self.port = self._bind(f"{config.host}:{config.port}")
         self.metrics_port: int | None = None
@@ -580,10 +596,13 @@ class PolicyServer:
         return ModelHandle(name, engine, batcher)
 
     def _interceptors(self) -> list[grpc.ServerInterceptor]:
+        from xil_server.doors import oip
+
         # Health checks need no token: stalled ones are bounded like PolicyService calls,
-        # on the threads kept for them.
+        # on the threads kept for them. The Open Inference Protocol's probes are answered
+        # from the health service, and bounded the same way.
         health_check = BoundedUnary(
-            ("/grpc.health.v1.Health/Check",),
+            ("/grpc.health.v1.Health/Check", *oip.PROBES),
             self.servicer.watchdog,
             min(1.0, self.config.first_message_s),
             self.config.health_reserve,
@@ -594,7 +613,9 @@ class PolicyServer:
                 raise ConfigError("authentication is configured but no token was found")
             return [health_check]
         refused = self.metrics.responses
-        auth = TokenAuthInterceptor(tokens, lambda m: refused.labels(m, "UNAUTHENTICATED").inc())
+        auth = TokenAuthInterceptor(
+            tokens, lambda m: refused.labels(m, "UNAUTHENTICATED").inc(), oip.OPEN_METHODS
+        )
         return [health_check, auth]
 
     def _bind(self, address: str) -> int:
@@ -670,5 +691,6 @@ class PolicyServer:
     def close(self) -> None:
         self.executor.shutdown(wait=False, cancel_futures=True)  # idle RPC threads end
         self.sessions.shutdown()
+        self.oip.close()
         for handle in self.models.values():
             handle.batcher.close()

@@ -1,0 +1,1 @@
+"""Doors other than xil.v1 into the same inference core (PolicyServicer.infer)."""
