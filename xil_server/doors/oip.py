@@ -203,7 +203,10 @@ def _check_names(request: oip.ModelInferRequest, specs: Sequence[InputSpec], mod
         raise invalid(f"input {twice!r} appears {names.count(twice)} times; send each input once")
     missing = next((s for s in specs if s.name not in names), None)
     if missing is not None:
-        raise invalid(f"input {missing.name!r} is missing (expected {missing}); {takes}")
+        raise invalid(
+            f"input {missing.name!r} is missing (expected {missing.datatype} {missing.shape}); "
+            f"{takes}"
+        )
 
 
 def _typed(tensor: oip.ModelInferRequest.InferInputTensor, shape: tuple[int, ...]) -> np.ndarray:
@@ -242,10 +245,11 @@ def _array(
     """One input, [B, *row], as sent (its values are checked row by row by infer)."""
     name, datatype = tensor.name, tensor.datatype
     if datatype != spec.datatype:
-        known = (
-            "" if datatype in KNOWN else f" (unknown datatype; the protocol's: {', '.join(KNOWN)})"
+        known = "" if datatype in KNOWN else f"; {echo(datatype)} is no datatype of the protocol"
+        raise invalid(
+            f"input {name!r} has datatype {echo(datatype)}, expected {spec.datatype} "
+            f"(shape {spec.shape}{known})"
         )
-        raise invalid(f"input {name!r} has datatype {echo(datatype)}, expected {spec}{known}")
     if tensor.parameters:
         key = next(iter(tensor.parameters))
         raise invalid(
