@@ -494,3 +494,32 @@ def test_readiness_agrees_with_the_health_service_and_drain(tiny_engine: PolicyE
     finally:
         gate.set()
         drain.join(15)
+
+
+# --------------------------------------------------------------------------- benchmark
+
+
+def test_doors_benchmark_interleaves_each_door_with_predict(
+    server: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from benchmarks import doors
+
+    log: list[str] = []
+
+    def logged(door: doors.Door) -> doors.Door:
+        def connect(target: str, model: str, frame: Any) -> doors.Call:
+            call = door.connect(target, model, frame)
+            return lambda seed: (log.append(door.name), call(seed))[1]
+
+        return doors.Door(door.name, connect)
+
+    monkeypatch.setattr(doors, "BASELINE", logged(doors.BASELINE))
+    result = doors.measure(server, "tiny", window(seed=4), [logged(d) for d in doors.DOORS], 3, 1)
+    # Predict's actions, then the door's for the same seed (equal), then the rounds: the
+    # warm-up's and 3 measured, who goes first alternating.
+    assert result["oip_max_abs_diff_vs_predict"] == 0.0
+    assert log == ["predict", "oip"] + ["predict", "oip", "oip", "predict"] * 2
+    assert result["oip_over_predict_p50_ratio"] == round(
+        float(result["oip_p50_ms"]) / float(result["predict_p50_ms"]),
+        3,  # type: ignore[arg-type]
+    )
