@@ -25,6 +25,7 @@ from functools import cached_property, lru_cache
 import numpy as np
 
 from xil_server.config import BCConfig, BesoConfig, DDPMConfig, HeadConfig, RFConfig
+from xil_server.rtc import Inpainting, guidance_weight
 
 
 class StepRangeError(ValueError):
@@ -64,6 +65,10 @@ class SamplingPlan:
     # x0 is clipped to the action bounds widened ``clip`` times about their centre (None: no
     # clip); the bounds come from the normalizer (run_plan's ``bounds``).
     clip: float | None = None
+    # (S,) each step's input as the forward process makes it, x = signal * a + noise_std * eps
+    # (what real-time chunking noises a prefix with); None for a plan that does not sample.
+    signal: np.ndarray | None = None
+    noise_std: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -123,6 +128,8 @@ def beso_plan(cfg: BesoConfig, steps: int) -> SamplingPlan:
         next_from_x=ratio,
         next_from_x0=1 - ratio,
         noise_coef=up,
+        signal=np.ones(steps),
+        noise_std=sigma,
     )
 
 
@@ -172,6 +179,8 @@ def ddpm_plan(cfg: DDPMConfig, steps: int) -> SamplingPlan:
         next_from_x0=np.sqrt(ab_next) - to_eps * np.sqrt(ab),
         noise_coef=sigma,
         clip=cfg.clip_sample,
+        signal=np.sqrt(ab),
+        noise_std=np.sqrt(1 - ab),
     )
 
 
@@ -192,6 +201,8 @@ def rf_plan(cfg: RFConfig, steps: int) -> SamplingPlan:
         next_from_x=ratio,
         next_from_x0=1 - ratio,
         noise_coef=np.zeros(steps),
+        signal=1 - t[:-1],
+        noise_std=t[:-1],
     )
 
 
@@ -231,6 +242,11 @@ def make_plan(head: HeadConfig, steps: int) -> SamplingPlan:
 
 
 Denoise = Callable[[np.ndarray, np.ndarray], np.ndarray]
+# x_in, level -> (prediction, u -> J^T u): the denoiser and its vector-Jacobian product
+# w.r.t. x_in, both (B, Ta, Da).
+DenoiseVjp = Callable[
+    [np.ndarray, np.ndarray], tuple[np.ndarray, Callable[[np.ndarray], np.ndarray]]
+]
 NoiseSource = Callable[[], np.ndarray]
 
 
@@ -255,25 +271,87 @@ def run_plan(
     noise: NoiseSource,
     batch: int,
     bounds: Bounds | None = None,
+    inpaint: Inpainting | None = None,
+    denoise_vjp: DenoiseVjp | None = None,
 ) -> np.ndarray:
     """Execute ``plan``; ``denoise(x_in (B,Ta,Da), level (B,)) -> (B,Ta,Da)``, ``noise() -> (B,Ta,Da)``.
 
     ``bounds``: the normalized training range of the actions, (low (Da,), high (Da,)), used
     by plans that clip x0 (DDPM's clip_sample); the final sample is returned unclipped.
+    ``inpaint``: real-time chunking prefixes per row (:mod:`xil_server.rtc`); guided rows
+    need ``denoise_vjp``, the denoiser with its vector-Jacobian product w.r.t. x_in.
     """
     c = plan.coefficients32
     box = x0_box(plan, bounds)
-    x = np.float32(plan.init_scale) * noise()
+    z0 = noise()
+    x = np.float32(plan.init_scale) * z0
+    guided = inpaint is not None and inpaint.guided
+    if inpaint is not None and (plan.signal is None or plan.noise_std is None):
+        raise ValueError("this head does not sample, so it cannot inpaint a prefix")
+    if guided and denoise_vjp is None:
+        raise ValueError("guided inpainting needs the denoiser's vector-Jacobian product")
     for i in range(plan.steps):
         level = np.full((batch,), plan.noise_level[i], dtype=np.float32)
-        pred = denoise(c["input_scale"][i] * x, level)
+        if inpaint is not None and inpaint.hard:
+            x = _overwrite(x, inpaint, plan, i, z0)
+        x_in = c["input_scale"][i] * x
+        if guided:
+            assert denoise_vjp is not None
+            pred, vjp = denoise_vjp(x_in, level)
+        else:
+            pred = denoise(x_in, level)
         x0 = c["x0_from_x"][i] * x + c["x0_from_pred"][i] * pred
         if box is not None:
             x0 = np.clip(x0, *box)
+        if guided:
+            assert inpaint is not None
+            x0 = x0 + _guidance(inpaint, plan, i, x0, vjp)
+            if box is not None:
+                x0 = np.clip(x0, *box)
         x = c["next_from_x"][i] * x + c["next_from_x0"][i] * x0
         if plan.noise_coef[i] > 0:
             x = x + c["noise_coef"][i] * noise()
+    if inpaint is not None and inpaint.hard:
+        x = np.where(inpaint.frozen, inpaint.target, x)
     return x
+
+
+def _overwrite(
+    x: np.ndarray, inpaint: Inpainting, plan: SamplingPlan, i: int, z0: np.ndarray
+) -> np.ndarray:
+    """Hard inpainting: the frozen rows become the prefix noised to step i's level with the
+    request's initial noise, signal_i * Y + noise_std_i * z0 (for a deterministic sampler,
+    the trajectory that ends exactly at Y)."""
+    assert plan.signal is not None and plan.noise_std is not None
+    noised = np.float32(plan.signal[i]) * inpaint.target + np.float32(plan.noise_std[i]) * z0
+    return np.where(inpaint.frozen, noised, x)
+
+
+def _guidance(
+    inpaint: Inpainting,
+    plan: SamplingPlan,
+    i: int,
+    x0: np.ndarray,
+    vjp: Callable[[np.ndarray], np.ndarray],
+) -> np.ndarray:
+    """The pseudo-inverse guidance of step i, as a correction of the clean-action estimate
+    x0 (B, Ta, Da).
+
+    The paper's Euler step in flow time (tau: 0 noise -> 1 data) is
+    x <- x + dtau (v + lambda g), g = J^T [W (Y - x1)], J = dx1/dx. Every plan here is an
+    Euler (DDIM) step written through x0 in some parameterization x = s x_flow with flow
+    time t = noise_std / (signal + noise_std), s = signal + noise_std; moving x0 by
+    t lambda g_flow moves x_flow by exactly dtau lambda g_flow. With g_flow = s J_x^T u,
+    that is x0 += noise_std lambda J_x^T u, where J_x = dx0/dx =
+    x0_from_x I + x0_from_pred input_scale J_net (the clip on x0 is not differentiated).
+    For rectified flow (s = 1) this is the reference algorithm step for step.
+    """
+    assert plan.signal is not None and plan.noise_std is not None
+    c = plan.coefficients32
+    u = inpaint.guide * (inpaint.target - x0)
+    g = c["x0_from_x"][i] * u + (c["x0_from_pred"][i] * c["input_scale"][i]) * vjp(u)
+    weight = guidance_weight(plan.signal[i], plan.noise_std[i])
+    return np.float32(plan.noise_std[i] * weight) * g
 
 
 _COEFFICIENTS = (

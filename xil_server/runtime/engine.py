@@ -7,7 +7,7 @@ over runtime.denoise -> unnormalize -> clip -> actions (B, Ta, Da)``. Imports no
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -24,6 +24,7 @@ from xil_server.checkpoint import (
 )
 from xil_server.language import DEFAULT_INSTRUCTION_CACHE, LANGUAGE_KEY, InstructionEmbeddings
 from xil_server.normalization import Normalizer
+from xil_server.rtc import METHODS, Prefix, inpainting
 from xil_server.runtime.onnx_runtime import ENCODE_FILE, LANGUAGE_FILE
 from xil_server.samplers import make_plan, request_noise, run_plan, step_range
 
@@ -39,6 +40,15 @@ class Runtime(Protocol):
 
     def embed_language(self, ids: np.ndarray) -> np.ndarray:
         """Instruction token ids (B, ...) int64 -> language embedding (B, D) float32."""
+
+
+class GradientRuntime(Runtime, Protocol):
+    """A runtime with autograd (torch): what guided real-time chunking needs."""
+
+    def denoise_vjp(
+        self, context: Any, x: np.ndarray, level: np.ndarray
+    ) -> tuple[np.ndarray, Callable[[np.ndarray], np.ndarray]]:
+        """As ``denoise``, plus ``u (B, Ta, Da) -> J^T u``, J = d prediction / d x."""
 
 
 @dataclass
@@ -84,6 +94,14 @@ class PolicyEngine:
             raise CheckpointError(f"model {self.meta.name!r}: {err}") from None
 
     @property
+    def rtc_methods(self) -> tuple[str, ...]:
+        """The real-time chunking methods this model can serve: none for a head that does
+        not sample (BC); ``hard`` on any runtime; ``guided`` where the runtime has autograd."""
+        if make_plan(self.config.head, self.steps.default).signal is None:
+            return ()
+        return METHODS if hasattr(self.runtime, "denoise_vjp") else ("hard",)
+
+    @property
     def spec(self):
         return self.meta.spec
 
@@ -110,16 +128,50 @@ class PolicyEngine:
         steps: int,
         rngs: Sequence[np.random.Generator],
         instructions: Sequence[str] | None = None,
+        prefixes: Sequence[Prefix | None] | None = None,
     ) -> np.ndarray:
-        """The sampling plan's result before any clip: normalized chunks (B, Ta, Da)."""
+        """The sampling plan's result before any clip: normalized chunks (B, Ta, Da).
+        ``prefixes``: one real-time chunking prefix (or None) per row."""
         batch = next(iter(obs.values())).shape[0]
         if len(rngs) != batch:
             raise ValueError(f"{len(rngs)} generators for a batch of {batch}")
+        inpaint = self._inpainting(prefixes, batch)
         context = self.encode(obs, instructions)
         noise = request_noise(list(rngs), (self.config.chunk, self.spec.action_dim))
         denoise = lambda x_in, level: self.runtime.denoise(context, x_in, level)  # noqa: E731
+        denoise_vjp = None
+        if inpaint is not None and inpaint.guided:
+            runtime: GradientRuntime = self.runtime  # type: ignore[assignment]
+            denoise_vjp = lambda x_in, level: runtime.denoise_vjp(context, x_in, level)  # noqa: E731
         plan = make_plan(self.config.head, self.steps.check(steps))
-        return run_plan(plan, denoise, noise, batch, self.action_bounds())
+        return run_plan(plan, denoise, noise, batch, self.action_bounds(), inpaint, denoise_vjp)
+
+    def _inpainting(self, prefixes: Sequence[Prefix | None] | None, batch: int):
+        if prefixes is None:
+            return None
+        if len(prefixes) != batch:
+            raise ValueError(f"{len(prefixes)} prefixes for a batch of {batch}")
+        for p in prefixes:
+            if p is not None and p.method not in self.rtc_methods:
+                raise ValueError(self.unsupported(p.method))
+        return inpainting(
+            list(prefixes), self.config.chunk, self.spec.action_dim,
+            self.normalizer.normalize_actions,
+        )  # fmt: skip
+
+    def unsupported(self, method: str) -> str:
+        """Why this model cannot serve real-time chunking ``method``, naming what it can."""
+        head = self.config.head.type
+        if not self.rtc_methods:
+            return (
+                f"head {head!r} does not sample, so it cannot inpaint a prefix (real-time "
+                "chunking needs a sampling head: rf, beso or ddpm); send no prefix"
+            )
+        return (
+            f"prefix method {method!r} is not supported by the {self.runtime.name} runtime "
+            f"(guided needs a vector-Jacobian product through the denoiser, i.e. torch); "
+            f"this model supports: {', '.join(self.rtc_methods)}"
+        )
 
     def predict(
         self,
@@ -127,16 +179,18 @@ class PolicyEngine:
         steps: int | None = None,
         rngs: Sequence[np.random.Generator] | None = None,
         instructions: Sequence[str] | None = None,
+        prefixes: Sequence[Prefix | None] | None = None,
     ) -> Prediction:
         """obs[key] (B, T, *frame_shape) as the spec declares; one generator and, for a
-        language-conditioned model, one instruction per batch row (others ignore them)."""
+        language-conditioned model, one instruction per batch row (others ignore them);
+        optionally one real-time chunking prefix (or None) per row."""
         n_steps = self.steps.check(steps)
         batch = next(iter(obs.values())).shape[0]
         generators = (
             list(rngs) if rngs is not None else [np.random.default_rng() for _ in range(batch)]
         )
         start = time.perf_counter()
-        x = self.sample(obs, n_steps, generators, instructions)
+        x = self.sample(obs, n_steps, generators, instructions, prefixes)
         # Clip to the training range in normalized space (whatever the normalization mode),
         # then map back and bound to what the spec accepts.
         actions = self.normalizer.unnormalize_actions(np.clip(x, *self.action_bounds()))

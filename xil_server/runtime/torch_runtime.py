@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 import torch
@@ -74,10 +74,15 @@ class TorchRuntime:
         set_threads(threads, str(ckpt.path))
         policy = Policy(ckpt.config, ckpt.spec, pretrained=False)  # the checkpoint has them
         load_weights(policy, ckpt.weights, f"{ckpt.path}/{WEIGHTS_FILE}")
+        # A served policy is never trained: guided inpainting's backward pass then computes
+        # input gradients only (no weight gradients, about half the work).
+        policy.requires_grad_(False)
         _loaded[0] = True
         return cls(policy, device)
 
-    @torch.inference_mode()
+    # no_grad, not inference_mode: inference tensors cannot be saved for a backward pass, and
+    # guided inpainting differentiates the denoiser with this context as a constant.
+    @torch.no_grad()
     def encode(self, obs: Mapping[str, np.ndarray]) -> torch.Tensor:
         return self.policy.encode({k: to_tensor(v, self.device) for k, v in obs.items()})
 
@@ -93,3 +98,19 @@ class TorchRuntime:
             context, to_tensor(x, self.device), to_tensor(level, self.device)
         )
         return pred.float().cpu().numpy()
+
+    def denoise_vjp(
+        self, context: torch.Tensor, x: np.ndarray, level: np.ndarray
+    ) -> tuple[np.ndarray, Callable[[np.ndarray], np.ndarray]]:
+        """The prediction and its vector-Jacobian product w.r.t. ``x``: one forward pass that
+        records the graph, and one backward pass when the returned function is called (once)."""
+        with torch.enable_grad():
+            x_t = to_tensor(x, self.device).requires_grad_(True)
+            pred = self.policy.denoise(context, x_t, to_tensor(level, self.device))
+
+        def vjp(u: np.ndarray) -> np.ndarray:
+            cotangent = to_tensor(u, self.device).to(pred.dtype)
+            (grad,) = torch.autograd.grad(pred, x_t, cotangent)
+            return grad.float().cpu().numpy()
+
+        return pred.detach().float().cpu().numpy(), vjp
