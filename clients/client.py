@@ -20,7 +20,7 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -71,6 +71,34 @@ class Chunk:
     actions: np.ndarray  # (chunk_length, action_dim) float32
     denoising_steps: int
     inference_ms: float
+
+
+@dataclass(frozen=True)
+class RtcPrefix:
+    """Real-time chunking (docs/rtc.md): the new chunk continues the previous one.
+
+    ``actions``: (n, action_dim) float32, the previous chunk's actions that will still
+    execute, shifted so row 0 is the new chunk's index 0; None: the server uses the
+    session's previous chunk (a :class:`Session` only). ``executed``: with actions None, how
+    many actions of the previous chunk were executed since it was returned. ``delay`` d: the
+    first d actions of the new chunk execute from the old chunk anyway (frozen). ``horizon``
+    s: execution horizon, 0 = chunk length. ``method``: "guided" or "hard" (GetPolicyInfo
+    metadata ``rtc.methods`` lists what the model serves).
+    """
+
+    actions: np.ndarray | None
+    executed: int = 0
+    delay: int = 0
+    horizon: int = 0
+    method: str = "guided"
+
+    def message(self) -> pb.RtcPrefix:
+        msg = pb.RtcPrefix(
+            executed=self.executed, delay=self.delay, horizon=self.horizon, method=self.method
+        )
+        if self.actions is not None:
+            msg.actions.CopyFrom(tensors.encode(np.asarray(self.actions, np.float32)))
+        return msg
 
 
 def _chunk(msg: pb.ActionChunk) -> Chunk:
@@ -184,13 +212,17 @@ class PolicyClient:
         steps: int | None = None,
         seed: int | None = None,
         instruction: str = "",
+        prefix: RtcPrefix | None = None,
     ) -> Chunk:
-        """Stateless: ``obs[key]`` is (obs_history, *frame), or *frame when the history is 1."""
+        """Stateless: ``obs[key]`` is (obs_history, *frame), or *frame when the history is 1.
+        ``prefix``: real-time chunking; stateless, so its ``actions`` must be set."""
         request = pb.PredictRequest(
             observations=self.prepare(obs),
             instruction=instruction,
             options=_options(steps, seed, self.model),
         )
+        if prefix is not None:
+            request.prefix.CopyFrom(prefix.message())
         return _chunk(self._call(self.stub.Predict, request).chunk)
 
     def session(
@@ -223,6 +255,10 @@ class Session:
         self._next_index = 0  # the episode's index of the next frame
         self._broken = False  # a response did not arrive in time: reopen before the next call
         self._lock = threading.Lock()
+        # The last chunk returned, and whether this stream's server session holds it too (a
+        # new stream does not: a prefix of `executed` only is then sent with its actions).
+        self._last: np.ndarray | None = None
+        self._server_has_last = False
         self._open()
 
     def __enter__(self) -> Session:
@@ -237,6 +273,7 @@ class Session:
             iter(self._requests.get, None), metadata=self.client.metadata, wait_for_ready=True
         )
         self._broken = False
+        self._server_has_last = False
         reset = pb.Reset()
         reset.CopyFrom(self._reset)
         reset.start_frame_index = self._next_index - len(self._history)  # replayed next
@@ -275,12 +312,16 @@ class Session:
             raise PolicyError(code, response.error.message)
         return response
 
-    def _exchange(self, request: pb.StreamRequest) -> pb.StreamResponse:
+    def _exchange(
+        self, request: pb.StreamRequest, before_send: Callable[[], None] = lambda: None
+    ) -> pb.StreamResponse:
+        """``before_send`` runs before each attempt (after any reconnect)."""
         with self._lock:  # one request, one response: keep them paired
             if self._broken:
                 self._reconnect()
             for attempt in range(self.reconnects + 1):
                 try:
+                    before_send()
                     return self._send(request)
                 except grpc.RpcError as err:
                     if err.code() != grpc.StatusCode.UNAVAILABLE or attempt == self.reconnects:
@@ -317,19 +358,48 @@ class Session:
         )
         self._history.clear()
         self._next_index = 0
+        self._last = None
         self._exchange(pb.StreamRequest(reset=self._reset))
 
     def step(
-        self, frame: Mapping[str, np.ndarray], predict: bool = True, steps: int | None = None
+        self,
+        frame: Mapping[str, np.ndarray],
+        predict: bool = True,
+        steps: int | None = None,
+        prefix: RtcPrefix | None = None,
     ) -> Chunk | None:
-        """Send one frame (*frame per key); returns the chunk, or None when ``predict`` is False."""
+        """Send one frame (*frame per key); returns the chunk, or None when ``predict`` is False.
+        ``prefix``: real-time chunking; with ``actions`` None the server continues the last
+        chunk this session returned (after ``executed`` of its actions)."""
         msg = pb.Frame(observations=self.client.prepare(frame), predict=predict)
         if steps is not None:
             msg.options.denoising_steps = steps
-        response = self._exchange(pb.StreamRequest(frame=msg))
+        if prefix is not None:
+            msg.prefix.CopyFrom(prefix.message())
+        response = self._exchange_prefixed(msg, prefix)
         self._history.append(msg)
         self._next_index = response.frame_index + 1
-        return _chunk(response.chunk) if response.HasField("chunk") else None
+        if not response.HasField("chunk"):
+            return None
+        chunk = _chunk(response.chunk)
+        self._last, self._server_has_last = chunk.actions, True
+        return chunk
+
+    def _exchange_prefixed(self, msg: pb.Frame, prefix: RtcPrefix | None) -> pb.StreamResponse:
+        """Exchange ``msg``; where the stream was reopened since the last chunk, a prefix of
+        `executed` only carries the client's copy of that chunk instead (the new server
+        session has none)."""
+
+        request = pb.StreamRequest(frame=msg)  # (a copy of msg)
+
+        def fill() -> None:
+            if prefix is None or prefix.actions is not None or self._last is None:
+                return
+            if not self._server_has_last:
+                actions = tensors.encode(self._last[prefix.executed :])
+                request.frame.prefix.actions.CopyFrom(actions)
+
+        return self._exchange(request, before_send=fill)
 
     def close(self) -> None:
         self._requests.put(None)

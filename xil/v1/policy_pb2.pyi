@@ -36,6 +36,20 @@ class RequestOptions(_message.Message):
     model: str
     def __init__(self, denoising_steps: _Optional[int] = ..., seed: _Optional[int] = ..., model: _Optional[str] = ...) -> None: ...
 
+class RtcPrefix(_message.Message):
+    __slots__ = ("actions", "executed", "delay", "horizon", "method")
+    ACTIONS_FIELD_NUMBER: _ClassVar[int]
+    EXECUTED_FIELD_NUMBER: _ClassVar[int]
+    DELAY_FIELD_NUMBER: _ClassVar[int]
+    HORIZON_FIELD_NUMBER: _ClassVar[int]
+    METHOD_FIELD_NUMBER: _ClassVar[int]
+    actions: Tensor
+    executed: int
+    delay: int
+    horizon: int
+    method: str
+    def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., executed: _Optional[int] = ..., delay: _Optional[int] = ..., horizon: _Optional[int] = ..., method: _Optional[str] = ...) -> None: ...
+
 class GetPolicyInfoRequest(_message.Message):
     __slots__ = ("model",)
     MODEL_FIELD_NUMBER: _ClassVar[int]
@@ -103,7 +117,7 @@ class ListPoliciesResponse(_message.Message):
     def __init__(self, policies: _Optional[_Iterable[_Union[PolicyInfo, _Mapping]]] = ..., default_model: _Optional[str] = ...) -> None: ...
 
 class PredictRequest(_message.Message):
-    __slots__ = ("observations", "instruction", "options")
+    __slots__ = ("observations", "instruction", "options", "prefix")
     class ObservationsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -114,10 +128,12 @@ class PredictRequest(_message.Message):
     OBSERVATIONS_FIELD_NUMBER: _ClassVar[int]
     INSTRUCTION_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
+    PREFIX_FIELD_NUMBER: _ClassVar[int]
     observations: _containers.MessageMap[str, Tensor]
     instruction: str
     options: RequestOptions
-    def __init__(self, observations: _Optional[_Mapping[str, Tensor]] = ..., instruction: _Optional[str] = ..., options: _Optional[_Union[RequestOptions, _Mapping]] = ...) -> None: ...
+    prefix: RtcPrefix
+    def __init__(self, observations: _Optional[_Mapping[str, Tensor]] = ..., instruction: _Optional[str] = ..., options: _Optional[_Union[RequestOptions, _Mapping]] = ..., prefix: _Optional[_Union[RtcPrefix, _Mapping]] = ...) -> None: ...
 
 class ActionChunk(_message.Message):
     __slots__ = ("actions", "denoising_steps", "inference_ms")
@@ -154,7 +170,7 @@ class Reset(_message.Message):
     def __init__(self, instruction: _Optional[str] = ..., options: _Optional[_Union[RequestOptions, _Mapping]] = ..., start_frame_index: _Optional[int] = ...) -> None: ...
 
 class Frame(_message.Message):
-    __slots__ = ("observations", "predict", "options")
+    __slots__ = ("observations", "predict", "options", "prefix")
     class ObservationsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -165,10 +181,12 @@ class Frame(_message.Message):
     OBSERVATIONS_FIELD_NUMBER: _ClassVar[int]
     PREDICT_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
+    PREFIX_FIELD_NUMBER: _ClassVar[int]
     observations: _containers.MessageMap[str, Tensor]
     predict: bool
     options: RequestOptions
-    def __init__(self, observations: _Optional[_Mapping[str, Tensor]] = ..., predict: _Optional[bool] = ..., options: _Optional[_Union[RequestOptions, _Mapping]] = ...) -> None: ...
+    prefix: RtcPrefix
+    def __init__(self, observations: _Optional[_Mapping[str, Tensor]] = ..., predict: _Optional[bool] = ..., options: _Optional[_Union[RequestOptions, _Mapping]] = ..., prefix: _Optional[_Union[RtcPrefix, _Mapping]] = ...) -> None: ...
 
 class Error(_message.Message):
     __slots__ = ("code", "message")

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import grpc
 import numpy as np
 
+from xil_server.rtc import Prefix
 from xil_server.runtime.engine import PolicyEngine
 from xil_server.serving.metrics import Metrics
 from xil_server.serving.validation import RequestError
@@ -66,6 +67,7 @@ class Job:
     rng: np.random.Generator
     deadline: float | None  # time.monotonic() after which the result is useless
     instruction: str = ""  # ignored by models without a language encoder
+    prefix: Prefix | None = None  # real-time chunking: the previous chunk to continue
     enqueued: float = field(default_factory=time.monotonic)
     future: Future[Result] = field(default_factory=Future)
 
@@ -268,7 +270,10 @@ class Batcher:
     def _predict(self, steps: int, jobs: list[Job]) -> tuple[np.ndarray, float]:
         obs = {k: np.concatenate([j.window[k] for j in jobs]) for k in jobs[0].window}
         instructions = [j.instruction for j in jobs]
-        pred = self.engine.predict(obs, steps, [j.rng for j in jobs], instructions)
+        # Rows with and without a prefix share the batch: a row without one gets exactly its
+        # plain sample (its guidance weights are 0).
+        prefixes = [j.prefix for j in jobs] if any(j.prefix is not None for j in jobs) else None
+        pred = self.engine.predict(obs, steps, [j.rng for j in jobs], instructions, prefixes)
         self._inference_time.observe(pred.inference_ms / 1e3)
         self._batch_size.observe(len(jobs))
         return pred.actions, pred.inference_ms

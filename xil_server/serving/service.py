@@ -27,6 +27,7 @@ from xil.v1 import policy_pb2 as pb
 from xil_server.checkpoint import CheckpointError
 from xil_server.config import LanguageConfig, TaskEmbeddingConfig
 from xil_server.language import InstructionError, example_instructions
+from xil_server.rtc import GUIDANCE_BETA, Prefix
 from xil_server.runtime.engine import PolicyEngine, example_observations
 from xil_server.samplers import StepRangeError
 from xil_server.serving.auth import TokenAuthInterceptor
@@ -47,6 +48,7 @@ from xil_server.serving.validation import (
     Received,
     RequestError,
     decode_frame,
+    decode_prefix,
     decode_window,
     echo,
     invalid,
@@ -61,6 +63,16 @@ WARM_UP_S = 600.0  # the warm-up's wait for its first batch (a slow model on a b
 def model_health_name(model: str) -> str:
     """Per-model name in the standard health service, e.g. ``xil.v1.PolicyService/lift``."""
     return f"{SERVICE_NAME}/{model}"
+
+
+def rtc_metadata(engine: PolicyEngine) -> dict[str, str]:
+    """PolicyInfo.metadata on real-time chunking (docs/rtc.md): ``rtc.methods``, a JSON list
+    of the prefix methods this model and runtime serve (empty: none), and, where guided is
+    among them, ``rtc.guidance_beta``, the cap on the guidance weight."""
+    out = {"rtc.methods": json.dumps(list(engine.rtc_methods))}
+    if "guided" in engine.rtc_methods:
+        out["rtc.guidance_beta"] = f"{GUIDANCE_BETA:g}"
+    return out
 
 
 def language_metadata(language: LanguageConfig | None) -> dict[str, str]:
@@ -131,6 +143,7 @@ class ModelHandle:
         if pointcloud:  # how the training point clouds were made: clients rebuild them so
             metadata["pointcloud"] = json.dumps(pointcloud)
         metadata.update(language_metadata(meta.policy.language()))
+        metadata.update(rtc_metadata(self.engine))
         if meta.evaluation:
             metadata.update({f"evaluation.{k}": json.dumps(v) for k, v in meta.evaluation.items()})
         return pb.PolicyInfo(
@@ -173,11 +186,13 @@ class ModelHandle:
         rng: np.random.Generator,
         caller: Caller,
         instruction: str = "",
+        prefix: Prefix | None = None,
     ) -> Answer:
         """Queue one request and wait for it, within the caller's deadline and while it is
         there (a cancel or a passed deadline also cancels the queued job)."""
         steps = self.check_steps(steps)
-        job = Job(window, steps, rng, caller.deadline, self.check_instruction(instruction))
+        instruction = self.check_instruction(instruction)
+        job = Job(window, steps, rng, caller.deadline, instruction, prefix=prefix)
         result = wait_result(self.batcher.submit(job), caller.deadline, caller.alive, self.name)
         return Answer(result.actions, job.steps, result.inference_ms)
 
@@ -361,6 +376,7 @@ class PolicyServicer:
             steps=opts.denoising_steps if opts.HasField("denoising_steps") else None,
             seed=opts.seed if opts.HasField("seed") else None,
             instruction=request.instruction,
+            prefix=request.prefix if request.HasField("prefix") else None,
         )
         return pb.PredictResponse(chunk=answer.chunk())
 
@@ -391,11 +407,14 @@ class PolicyServicer:
         steps: int | None = None,
         seed: int | None = None,
         instruction: str = "",
+        *,
+        prefix: pb.RtcPrefix | None = None,
     ) -> Answer:
         """What every door's predict comes down to: the same checks (keys, dtypes, shapes,
         finite and bounded values, step range, instruction), limits, drain, batching and
         metrics as ``Predict``, with ``observations`` shaped as Predict takes them
-        ((obs_history, *frame), or *frame with a history of 1). Raises RequestError."""
+        ((obs_history, *frame), or *frame with a history of 1). ``prefix``: a real-time
+        chunking prefix (stateless: its actions must be set). Raises RequestError."""
         with self.in_flight():
             self._refuse_if_draining()
             with self.work.hold():
@@ -410,8 +429,9 @@ class PolicyServicer:
                     engine.normalizer.observations,
                 )
                 rng = np.random.default_rng(seed)
+                rtc = None if prefix is None else decode_prefix(prefix, engine, None, False)
                 self._codec(handle.name, start)
-                return handle.run(window, steps, rng, caller, instruction)
+                return handle.run(window, steps, rng, caller, instruction, rtc)
 
     def stream_actions(
         self, requests: Iterator[bytes], context: grpc.ServicerContext
@@ -496,17 +516,25 @@ class _Stream:
         )
         index = session.frame_index + 1
         steps, rng = session.merged_options(frame.options, index)
-        if frame.predict:
-            # Validate before the frame joins the history: a refused frame changes nothing.
-            handle.check_steps(steps)
         if not frame.predict:
+            if frame.HasField("prefix"):
+                raise invalid("a frame with predict false computes no chunk: it takes no prefix")
             session.append(obs)
             return pb.StreamResponse(frame_index=index, ack=True)
+        # Validate before the frame joins the history: a refused frame changes nothing.
+        handle.check_steps(steps)
+        prefix = (
+            decode_prefix(frame.prefix, engine, session.previous, True)
+            if frame.HasField("prefix")
+            else None
+        )
         window = session.window(obs)
         self.servicer._codec(handle.name, start)
-        chunk = handle.predict(window, steps, rng, self.context, session.instruction)
+        caller = Caller.of(self.context)
+        answer = handle.run(window, steps, rng, caller, session.instruction, prefix)
         session.append(obs)  # only once answered: a refused frame never joins the history
-        return pb.StreamResponse(frame_index=index, chunk=chunk)
+        session.previous = answer.actions
+        return pb.StreamResponse(frame_index=index, chunk=answer.chunk())
 
 
 class AddressInUse(ConfigError):

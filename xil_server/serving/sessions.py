@@ -34,6 +34,9 @@ class Session:
         self.instruction = ""
         self.options = pb.RequestOptions()
         self.rng = np.random.default_rng()
+        # The last chunk returned (chunk_length, action_dim), robot units: what a real-time
+        # chunking prefix that sends only `executed` continues. None after a reset.
+        self.previous: np.ndarray | None = None
 
     def reset(self, instruction: str, options: pb.RequestOptions, start_frame_index: int) -> None:
         if start_frame_index < 0:
@@ -43,6 +46,7 @@ class Session:
         self.instruction = instruction
         self.options = options
         self.rng = np.random.default_rng()  # an unseeded episode: fresh noise
+        self.previous = None
 
     def append(self, frame: dict[str, np.ndarray]) -> None:
         self.frames.append(frame)

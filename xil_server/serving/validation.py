@@ -19,6 +19,8 @@ import numpy as np
 from xil import tensors
 from xil.v1 import policy_pb2 as pb
 from xil_server.config import ObservationSpec, PolicySpec
+from xil_server.rtc import METHODS, Prefix, PrefixError
+from xil_server.runtime.engine import PolicyEngine
 
 # gRPC carries a status message in a trailer; the client's default metadata limit is 8 KiB.
 MAX_MESSAGE_CHARS = 2000
@@ -196,3 +198,86 @@ def decode_frame(
         _check_range(o.name, array, (bounds or {}).get(o.name))
         out[o.name] = array
     return out
+
+
+def decode_prefix(
+    msg: pb.RtcPrefix,
+    engine: PolicyEngine,
+    previous: np.ndarray | None,
+    in_session: bool,
+) -> Prefix:
+    """A request's real-time chunking prefix, checked against the model (docs/rtc.md).
+
+    ``previous``: the last chunk a session returned (chunk_length, action_dim), robot units,
+    or None; ``in_session``: a StreamActions frame (Predict is stateless: no previous chunk).
+    """
+    chunk, action_dim = engine.config.chunk, engine.spec.action_dim
+    method = msg.method or "guided"
+    if method not in METHODS:
+        raise invalid(f"prefix method {echo(method)} is unknown; use one of: {', '.join(METHODS)}")
+    if method not in engine.rtc_methods:
+        raise invalid(engine.unsupported(method))
+    for name in ("executed", "delay", "horizon"):
+        if getattr(msg, name) < 0:
+            raise invalid(f"prefix {name} {getattr(msg, name)} is negative")
+    if msg.executed > chunk:
+        raise invalid(
+            f"prefix executed {msg.executed} exceeds the chunk_length {chunk}: a chunk has "
+            f"only {chunk} actions"
+        )
+    if msg.HasField("actions"):
+        actions = _prefix_actions(msg, engine)
+    elif not in_session:
+        raise invalid(
+            "Predict is stateless: set prefix.actions (only a StreamActions session keeps "
+            "the previous chunk, so there a prefix may send only `executed`)"
+        )
+    elif previous is None:
+        raise RequestError(
+            grpc.StatusCode.FAILED_PRECONDITION,
+            "this session has returned no chunk since its reset: set prefix.actions, or "
+            "send a prefix only once a chunk was returned",
+        )
+    else:
+        actions = previous[msg.executed :]
+    prefix = Prefix(actions, msg.delay, msg.horizon, method)
+    try:
+        prefix.check(chunk, action_dim)
+    except PrefixError as err:
+        raise invalid(str(err)) from None
+    return prefix
+
+
+def _prefix_actions(msg: pb.RtcPrefix, engine: PolicyEngine) -> np.ndarray:
+    """prefix.actions decoded: float32 (n, action_dim), n = chunk_length - executed when
+    executed is set, finite, within the action bounds the server clips chunks to."""
+    chunk, spec = engine.config.chunk, engine.spec
+    try:
+        # A loose element limit (the request size already bounds it): the shape checks
+        # below then name rows and action_dim, not a bare element count.
+        limit = max(1 << 16, 4 * chunk * spec.action_dim)
+        actions = tensors.decode(msg.actions, "prefix.actions", limit)
+    except tensors.TensorError as err:
+        raise invalid(str(err)) from None
+    if actions.dtype != np.float32:
+        raise invalid(f"prefix.actions has dtype {actions.dtype.name}, expected float32")
+    rows = actions.shape[0] if actions.ndim == 2 else None
+    if actions.ndim != 2 or actions.shape[1] != spec.action_dim:
+        raise invalid(
+            f"prefix.actions has shape {list(actions.shape)}, expected (rows, action_dim "
+            f"{spec.action_dim}) with rows <= chunk_length {chunk}"
+        )
+    if msg.executed and rows != chunk - msg.executed:
+        raise invalid(
+            f"prefix.actions has {rows} rows but chunk_length {chunk} - executed "
+            f"{msg.executed} = {chunk - msg.executed} actions of the previous chunk remain"
+        )
+    if not np.isfinite(actions).all():
+        raise invalid("prefix.actions contains NaN or infinite values")
+    if actions.size and (actions.min() < spec.action_low or actions.max() > spec.action_high):
+        low, high = float(actions.min()), float(actions.max())
+        raise invalid(
+            f"prefix.actions has values in [{low:.4g}, {high:.4g}], outside the action "
+            f"bounds [{spec.action_low:g}, {spec.action_high:g}] (chunks are clipped to them)"
+        )
+    return actions
