@@ -71,6 +71,7 @@ bench: install
 	$(PY) -m benchmarks.load
 	$(PY) -m benchmarks.steps
 	$(PY) -m benchmarks.render
+	$(PY) -m benchmarks.rtc
 
 clean:
 	rm -rf $(VENV) $(LIBERO_VENV) $(PEERS_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

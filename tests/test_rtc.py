@@ -333,3 +333,24 @@ def test_a_seeded_guided_request_is_deterministic(client: PolicyClient) -> None:
         prefix = RtcPrefix(previous[2:], executed=2, delay=1, horizon=2)
         a, b = (c.predict(OBS, seed=9, prefix=prefix).actions for _ in range(2))
     np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize(("head", "vjps"), [("rf", 4), ("beso", 3), ("ddpm", 4)])
+def test_one_vjp_per_step_except_where_negligible(
+    engines: dict[str, PolicyEngine], head: str, vjps: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """One backward pass per step; BESO's last step at sigma_min (network-term coefficient
+    1e-5 < VJP_NEGLIGIBLE) skips it. Counted on the real torch runtime."""
+    runtime = engines[head].runtime
+    calls: list[int] = []
+    original = runtime.denoise_vjp  # type: ignore[attr-defined]
+
+    def counted(context, x, level):  # type: ignore[no-untyped-def]
+        pred, vjp = original(context, x, level)
+        return pred, lambda u: (calls.append(1), vjp(u))[1]
+
+    monkeypatch.setattr(runtime, "denoise_vjp", counted)
+    obs = {k: v[None] for k, v in OBS.items()}
+    prefix = Prefix(np.zeros((CHUNK, 7), np.float32), 2, 3, "guided")
+    engines[head].predict(obs, 4, [np.random.default_rng(0)], prefixes=[prefix])
+    assert len(calls) == vjps

@@ -295,11 +295,11 @@ def run_plan(
         if inpaint is not None and inpaint.hard:
             x = _overwrite(x, inpaint, plan, i, z0)
         x_in = c["input_scale"][i] * x
-        if guided:
+        if guided and _network_term(plan, i) >= VJP_NEGLIGIBLE:
             assert denoise_vjp is not None
             pred, vjp = denoise_vjp(x_in, level)
         else:
-            pred = denoise(x_in, level)
+            pred, vjp = denoise(x_in, level), _no_vjp
         x0 = c["x0_from_x"][i] * x + c["x0_from_pred"][i] * pred
         if box is not None:
             x0 = np.clip(x0, *box)
@@ -314,6 +314,26 @@ def run_plan(
     if inpaint is not None and inpaint.hard:
         x = np.where(inpaint.frozen, inpaint.target, x)
     return x
+
+
+# A step's guidance is x0 += noise_std lambda (x0_from_x u + x0_from_pred input_scale J^T u):
+# where the network term's coefficient is below this (the last steps of BESO and DDPM, where
+# the clean estimate is the input itself to within sigma: e.g. 1e-5 at BESO's sigma_min), the
+# vector-Jacobian product is skipped and only the exact x0_from_x part applied; what is left
+# out is below VJP_NEGLIGIBLE |J^T u|. For rectified flow the coefficient is 5 t^2 at small
+# t, above the bound up to 64 steps; DDPM's last step is 3e-3 with the cosine schedule.
+VJP_NEGLIGIBLE = 1e-3
+
+
+def _network_term(plan: SamplingPlan, i: int) -> float:
+    """The coefficient of J^T u in step i's guidance correction of x0."""
+    assert plan.signal is not None and plan.noise_std is not None
+    weight = float(guidance_weight(plan.signal[i], plan.noise_std[i]))
+    return abs(plan.noise_std[i] * weight * plan.x0_from_pred[i] * plan.input_scale[i])
+
+
+def _no_vjp(u: np.ndarray) -> np.ndarray:
+    return np.zeros_like(u)
 
 
 def _overwrite(
