@@ -100,6 +100,7 @@ SERVE_FLAGS = {
     "tls_key": "tls.key",
     "tls_client_ca": "tls.client_ca",
     "drain_s": "drain_s",
+    "openpi_port": "openpi.port",
 }
 
 
@@ -390,6 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tls-key", type=Path, help="PEM private key")
     p.add_argument("--tls-client-ca", type=Path, help="PEM CA: require client certs (mTLS)")
     p.add_argument("--drain-s", type=float, help="grace for in-flight work on SIGTERM")
+    p.add_argument(
+        "--openpi-port", type=int, help="also serve openpi's websocket protocol (0: a free port)"
+    )
     add_set(p, "any other config field, e.g. --set sessions.max_sessions=8")
     p.add_argument(
         "--ready-file", type=Path, default=None, help="write the bound port here once serving"

@@ -24,16 +24,18 @@ def _token(metadata: Any) -> str | None:
     return None
 
 
+def accepted(token: str | None, tokens: frozenset[str]) -> bool:
+    """Whether ``token`` is one of ``tokens``: constant-time comparison against each (every
+    door checks its credentials here)."""
+    return token is not None and any(
+        hmac.compare_digest(token.encode(), t.encode()) for t in tokens
+    )
+
+
 class TokenAuthInterceptor(grpc.ServerInterceptor):
     def __init__(self, tokens: frozenset[str], on_refusal: Callable[[str], None]) -> None:
         self.tokens = tokens
         self.on_refusal = on_refusal
-
-    def _valid(self, token: str | None) -> bool:
-        # Constant-time comparison against every accepted token.
-        return token is not None and any(
-            hmac.compare_digest(token.encode(), t.encode()) for t in self.tokens
-        )
 
     def intercept_service(self, continuation, handler_call_details):
         method = handler_call_details.method
@@ -41,7 +43,7 @@ class TokenAuthInterceptor(grpc.ServerInterceptor):
         if handler is None or method.startswith(OPEN_PREFIXES):
             return handler
         token = _token(handler_call_details.invocation_metadata)
-        if self._valid(token):
+        if accepted(token, self.tokens):
             return handler
         self.on_refusal(method)
         message = (

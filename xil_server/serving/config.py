@@ -47,6 +47,54 @@ class SessionLimits(Strict):
     idle_timeout_s: float = Field(300.0, gt=0, description="a silent session is closed after")
 
 
+# openpi's example clients name their observations like this (its LIBERO example sends
+# observation/image, observation/wrist_image, observation/state and prompt); each maps to one
+# observation key of ours (robosuite's names). robot0_proprio-state is robosuite's own
+# concatenated proprioception, the closest to openpi's state vector.
+DEFAULT_OPENPI_KEYS: dict[str, str] = {
+    "observation/image": "agentview_image",
+    "observation/wrist_image": "robot0_eye_in_hand_image",
+    "observation/state": "robot0_proprio-state",
+}
+# Keys of an openpi observation message that are not observations (docs/wire.md).
+OPENPI_REQUEST_KEYS = ("prompt", "denoising_steps", "seed", "reset")
+
+
+class OpenpiConfig(Strict):
+    """openpi's websocket protocol beside gRPC (docs/wire.md, "openpi websocket door")."""
+
+    port: int | None = Field(
+        None, ge=0, le=65535, description="serve it on this port (0: a free one); None: off"
+    )
+    host: str | None = Field(None, description="default: the gRPC server's host")
+    key_map: dict[str, str] = Field(
+        default_factory=lambda: dict(DEFAULT_OPENPI_KEYS),
+        description="openpi observation name -> the model's observation key (one each); a "
+        "model's own keys are always accepted too; entries naming a key the model lacks are "
+        "unused for it",
+    )
+    max_connections: int = Field(64, ge=1, description="open websocket connections")
+    idle_timeout_s: float = Field(
+        300.0,
+        gt=0,
+        description="a connection with no observation for this long (the first one included) "
+        "is closed",
+    )
+
+    @model_validator(mode="after")
+    def _check_keys(self) -> OpenpiConfig:
+        reserved = sorted(set(self.key_map) & set(OPENPI_REQUEST_KEYS))
+        if reserved:
+            raise ValueError(f"key_map: {', '.join(reserved)} are request keys, not observations")
+        targets = list(self.key_map.values())
+        twice = sorted({t for t in targets if targets.count(t) > 1})
+        if twice:
+            raise ValueError(f"key_map: {', '.join(twice)} named by more than one openpi name")
+        if any(not k or not v for k, v in self.key_map.items()):
+            raise ValueError("key_map: names must not be empty")
+        return self
+
+
 class ServerConfig(Strict):
     host: str = "127.0.0.1"
     port: int = Field(50051, ge=0, le=65535)
@@ -99,6 +147,9 @@ class ServerConfig(Strict):
     metrics_port: int | None = Field(None, ge=0, le=65535, description="Prometheus /metrics")
     metrics_host: str = "127.0.0.1"
     drain_s: float = Field(10.0, ge=0, description="grace period for in-flight work on SIGTERM")
+    openpi: OpenpiConfig = Field(
+        default_factory=OpenpiConfig, description="openpi's websocket protocol (off by default)"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> ServerConfig:
@@ -119,6 +170,8 @@ class ServerConfig(Strict):
             )
         if self.export_cache is not None and self.runtime != "onnx":
             raise ValueError("export_cache is only used with runtime onnx")
+        if self.openpi.port and self.openpi.port == self.port:
+            raise ValueError(f"openpi.port {self.port} is the gRPC port: choose another")
         if self.max_concurrent_rpcs > self.max_workers:
             raise ValueError(
                 f"max_concurrent_rpcs ({self.max_concurrent_rpcs}) exceeds max_workers "

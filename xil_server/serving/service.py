@@ -15,7 +15,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping
 from concurrent import futures
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import grpc
 import numpy as np
@@ -51,6 +51,9 @@ from xil_server.serving.validation import (
     echo,
     invalid,
 )
+
+if TYPE_CHECKING:
+    from xil_server.doors.openpi import OpenpiDoor
 
 log = logging.getLogger("xil.serve")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
@@ -556,6 +559,15 @@ class PolicyServer:
         )
         self.port = self._bind(f"{config.host}:{config.port}")
         self.metrics_port: int | None = None
+        self.openpi = self._openpi_door()
+
+    def _openpi_door(self) -> OpenpiDoor | None:
+        """openpi's websocket protocol over this servicer (``openpi.port``), or None."""
+        if self.config.openpi.port is None:
+            return None
+        from xil_server.doors.openpi import OpenpiDoor  # it imports this module
+
+        return OpenpiDoor(self.servicer, self.config.openpi, self.config.host, self.config.tokens())
 
     def _handle(self, name: str, engine: PolicyEngine) -> ModelHandle:
         def on_health(serving: bool) -> None:
@@ -630,6 +642,8 @@ class PolicyServer:
             self.health.set(service, health_pb2.HealthCheckResponse.NOT_SERVING)
         self.server.start()
         try:
+            if self.openpi is not None:
+                self.openpi.start()
             for name, handle in self.models.items():
                 handle.warm_up()
                 self.health.set(model_health_name(name), health_pb2.HealthCheckResponse.SERVING)
@@ -638,6 +652,8 @@ class PolicyServer:
             raise
         self.health.set("", health_pb2.HealthCheckResponse.SERVING)
         self.health.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
+        if self.openpi is not None:
+            self.openpi.ready = True
         if self.config.metrics_port is not None:
             self.metrics_port = self.metrics.serve_http(
                 self.config.metrics_port, self.config.metrics_host
@@ -657,6 +673,8 @@ class PolicyServer:
         if not finished:
             self.sessions.cancel_all()
             self.servicer.watchdog.cancel_all()
+        if self.openpi is not None:  # replies on their way go out, then every connection closes
+            self.openpi.drain(min(grace, 1.0))
         # Handlers have returned (or were cancelled), but gRPC may still be sending their
         # responses: a short grace lets those complete; then every call is cancelled.
         self.server.stop(0.5).wait(timeout=1.0)
@@ -669,6 +687,8 @@ class PolicyServer:
 
     def close(self) -> None:
         self.executor.shutdown(wait=False, cancel_futures=True)  # idle RPC threads end
+        if self.openpi is not None:
+            self.openpi.close()
         self.sessions.shutdown()
         for handle in self.models.values():
             handle.batcher.close()

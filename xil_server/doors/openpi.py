@@ -1,0 +1,431 @@
+"""openpi's websocket protocol (``openpi-client``'s ``WebsocketClientPolicy``) beside gRPC.
+
+The protocol, as openpi-client 0.1.2 speaks it: a plain WebSocket, no compression. On connect
+the server sends one binary msgpack frame of metadata (here: the model's PolicyInfo as a map,
+the key map in use and the request keys). Then every binary frame from the client is one
+observation map, and the reply is a msgpack map with ``"actions"`` (H, D) float32,
+``"denoising_steps"``, ``"server_timing": {"infer_ms"}`` and ``"policy_timing": {"infer_ms"}``.
+``ActionChunkBroker`` slices every ndarray in a reply along axis 0, so ``actions`` is the
+only array in it. Arrays travel in openpi's msgpack layout (:mod:`xil.msgpack_arrays`). A
+refusal is a text frame ``"CODE: message"`` (the gRPC status and message ``Predict`` would
+give) followed by close code 1011, openpi's own way; other connections are unaffected.
+
+Every request goes through :meth:`PolicyServicer.infer` on a bounded thread pool, off the
+event loop: the batchers, limits, drain and metrics are the ones gRPC uses.
+
+Observations (``docs/wire.md``): the model's own keys, or openpi names through the configured
+key map (each names one model key); ``prompt`` is the instruction, ``denoising_steps`` and
+``seed`` the options, ``reset`` clears the connection's history. With an observation history
+T > 1 a message holds either whole windows (T, *frame), as ``Predict`` takes them, or one
+frame per key, which joins the connection's last T frames (the first repeated until there
+are T, as a StreamActions session does).
+
+Hostile clients: a message larger than the gRPC request limit is never read (websockets
+closes with 1009, naming both sizes), a connection limit (HTTP 503 at the handshake), an
+idle timeout (the first message included), text frames and undecodable msgpack refused.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import http
+import logging
+import threading
+import time
+from collections.abc import Callable, Mapping
+from concurrent import futures
+from dataclasses import dataclass
+from typing import Any
+
+import grpc
+import numpy as np
+from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
+from websockets.frames import CloseCode
+from websockets.http11 import Request, Response
+from websockets.protocol import State
+
+from xil import msgpack_arrays
+from xil.tensors import TensorError, TensorTooLarge
+from xil_server.serving.auth import accepted
+from xil_server.serving.config import OPENPI_REQUEST_KEYS, ConfigError, OpenpiConfig
+from xil_server.serving.service import Caller, ModelHandle, PolicyServicer
+from xil_server.serving.sessions import Session
+from xil_server.serving.validation import MAX_ECHO_ITEMS, RequestError, echo, invalid
+
+log = logging.getLogger("xil.serve.openpi")
+METHOD = "openpi"  # the method label of this door's requests in the metrics
+HEALTH_PATH = "/healthz"
+CLOSE_TIMEOUT_S = 2.0  # a client that never answers our close frame holds nothing longer
+MAX_SEED = 2**64 - 1  # RequestOptions.seed is a uint64
+
+
+@dataclass(frozen=True)
+class OpenpiRequest:
+    """One decoded observation message: model keys -> arrays as sent, and the options."""
+
+    observations: dict[str, np.ndarray]
+    instruction: str
+    steps: int | None
+    seed: int | None
+    reset: bool
+
+
+def key_map_for(key_map: Mapping[str, str], names: tuple[str, ...]) -> dict[str, str]:
+    """The entries of ``key_map`` that name one of the model's observation keys."""
+    return {openpi: ours for openpi, ours in key_map.items() if ours in names}
+
+
+def policy_metadata(handle: ModelHandle, key_map: Mapping[str, str]) -> dict[str, Any]:
+    """The metadata frame: PolicyInfo as a map, plus how to name things in a request."""
+    info = handle.info
+    return {
+        "model": info.model,
+        "version": info.version,
+        "observations": [
+            {"name": o.name, "dtype": o.dtype, "shape": list(o.shape)} for o in info.observations
+        ],
+        "action_dim": info.action_dim,
+        "chunk_length": info.chunk_length,
+        "obs_history": info.obs_history,
+        "control_rate_hz": info.control_rate_hz,
+        "min_denoising_steps": info.min_denoising_steps,
+        "max_denoising_steps": info.max_denoising_steps,
+        "default_denoising_steps": info.default_denoising_steps,
+        "components": dict(info.components),
+        "runtime": info.runtime,
+        "action_low": info.action_low,
+        "action_high": info.action_high,
+        "metadata": dict(info.metadata),
+        "key_map": dict(key_map),
+        "request_keys": list(OPENPI_REQUEST_KEYS),
+    }
+
+
+def _integer(value: Any, key: str, low: int, high: int) -> int:
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
+        raise invalid(f"{key!r} is a {type(value).__name__}, expected an integer")
+    if not low <= int(value) <= high:
+        raise invalid(f"{key!r} = {int(value)} is outside {low}..{high}")
+    return int(value)
+
+
+def _options(message: dict[Any, Any]) -> tuple[str, int | None, int | None, bool]:
+    """``prompt``, ``denoising_steps``, ``seed`` and ``reset`` of one message (checked)."""
+    prompt = message.get("prompt", "")
+    if not isinstance(prompt, str):
+        raise invalid(f"'prompt' is a {type(prompt).__name__}, expected a string (the instruction)")
+    steps = message.get("denoising_steps")
+    if steps is not None:  # its range is the model's: checked where Predict checks it
+        steps = _integer(steps, "denoising_steps", -(2**63), 2**63 - 1)
+    seed = message.get("seed")
+    if seed is not None:
+        seed = _integer(seed, "seed", 0, MAX_SEED)
+    reset = message.get("reset", False)
+    if not isinstance(reset, bool | np.bool_):
+        raise invalid(f"'reset' is a {type(reset).__name__}, expected a boolean")
+    return prompt, steps, seed, bool(reset)
+
+
+def _unknown_keys(
+    unknown: list[str], count: int, names: tuple[str, ...], key_map: dict[str, str]
+) -> str:
+    shown = ", ".join(map(echo, unknown))
+    more = f" and {count - MAX_ECHO_ITEMS} more" if count > MAX_ECHO_ITEMS else ""
+    aliases = ", ".join(f"{k} -> {v}" for k, v in key_map.items())
+    return (
+        f"{count} unknown observation key(s) {shown}{more}; the policy takes: {', '.join(names)}"
+        + (f" (or by openpi name: {aliases})" if aliases else "")
+        + f"; other keys: {', '.join(OPENPI_REQUEST_KEYS)}"
+    )
+
+
+def parse_request(message: Any, names: tuple[str, ...], key_map: dict[str, str]) -> OpenpiRequest:
+    """One decoded msgpack message -> the model's observations (keys translated through
+    ``key_map``, the model's own ``names`` as they are) and the options. Refuses anything
+    that is not a map of string keys to numpy arrays (numpy scalars: 0-d arrays)."""
+    if not isinstance(message, dict):
+        raise invalid(f"the message is a msgpack {type(message).__name__}, expected a map")
+    instruction, steps, seed, reset = _options(message)
+    observations: dict[str, np.ndarray] = {}
+    sent_as: dict[str, str] = {}
+    unknown: list[str] = []
+    n_unknown = 0
+    for key, value in message.items():
+        if not isinstance(key, str):
+            raise invalid(f"observation keys are strings; got a {type(key).__name__} key")
+        if key in OPENPI_REQUEST_KEYS:
+            continue
+        ours = key if key in names else key_map.get(key)
+        if ours is None:
+            n_unknown += 1
+            if len(unknown) < MAX_ECHO_ITEMS:
+                unknown.append(key)
+            continue
+        if ours in observations:
+            raise invalid(f"observation {ours!r} is sent twice: as {sent_as[ours]!r} and {key!r}")
+        if isinstance(value, np.generic):
+            value = np.asarray(value)
+        if not isinstance(value, np.ndarray):
+            raise invalid(
+                f"observation {echo(key)} is a {type(value).__name__}: send a numpy array "
+                "(openpi_client's msgpack_numpy packs arrays and numpy scalars)"
+            )
+        observations[ours], sent_as[ours] = value, key
+    if n_unknown:
+        raise invalid(_unknown_keys(unknown, n_unknown, names, key_map))
+    return OpenpiRequest(observations, instruction, steps, seed, reset)
+
+
+class _Connection:
+    """One client's state: its model, key map and observation history. :meth:`answer` runs
+    on the door's thread pool, one message at a time per connection."""
+
+    def __init__(
+        self, servicer: PolicyServicer, handle: ModelHandle, key_map: dict[str, str]
+    ) -> None:
+        self.servicer = servicer
+        self.handle = handle
+        self.key_map = key_map
+        self.spec = handle.engine.spec
+        self.names = tuple(o.name for o in self.spec.observations)
+        self.history = Session(handle.engine.config.obs_history, handle.name)
+
+    def _is_frame(self, observations: dict[str, np.ndarray]) -> bool:
+        """With a history T > 1: whether every observation is one frame (else: windows)."""
+        return self.history.history > 1 and all(
+            o.name in observations and observations[o.name].shape == o.shape
+            for o in self.spec.observations
+        )
+
+    def answer(self, raw: bytes, alive: Callable[[], bool]) -> bytes:
+        """One observation message -> the reply message; raises RequestError."""
+        start = time.perf_counter()
+        with self.servicer.call(METHOD):
+            try:
+                message = msgpack_arrays.unpackb(raw, self.servicer.config.max_tensor_elements)
+            except TensorTooLarge as err:
+                raise RequestError(grpc.StatusCode.RESOURCE_EXHAUSTED, str(err)) from None
+            except TensorError as err:
+                raise invalid(str(err)) from None
+            request = parse_request(message, self.names, self.key_map)
+            if request.reset:
+                self.history.frames.clear()
+            frame = self._is_frame(request.observations)
+            observations = request.observations
+            if frame:  # (T, *frame) per key from the connection's history and this frame
+                observations = {k: v[0] for k, v in self.history.window(observations).items()}
+            answer = self.servicer.infer(
+                self.handle.name,
+                observations,
+                Caller(None, alive),
+                request.steps,
+                request.seed,
+                request.instruction,
+            )
+            if frame:  # only once answered (a refusal closes the connection anyway)
+                self.history.append(request.observations)
+        infer_ms = (time.perf_counter() - start) * 1e3
+        return msgpack_arrays.packb(
+            {
+                "actions": answer.actions,  # (chunk_length, action_dim) float32
+                "denoising_steps": answer.denoising_steps,
+                "server_timing": {"infer_ms": infer_ms},
+                "policy_timing": {"infer_ms": answer.inference_ms},
+            }
+        )
+
+
+class OpenpiDoor:
+    """The websocket server: its own thread and event loop; requests on a thread pool of
+    ``max_connections`` threads (a connection has at most one request in flight)."""
+
+    def __init__(
+        self, servicer: PolicyServicer, config: OpenpiConfig, host: str, tokens: frozenset[str]
+    ) -> None:
+        self.servicer = servicer
+        self.config = config
+        self.host = config.host or host
+        self.tokens = tokens
+        self.ready = False  # set once every model has warmed up
+        self.port: int | None = None
+        self._pool = futures.ThreadPoolExecutor(config.max_connections, thread_name_prefix="openpi")
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(
+            target=self._loop.run_forever, name="openpi-door", daemon=True
+        )
+        self._server: Server | None = None
+        self._connections: set[ServerConnection] = set()
+        self._busy = 0  # requests between their message and their reply, for the drain
+
+    @property
+    def url(self) -> str:
+        host = self.host if self.host not in ("0.0.0.0", "::", "[::]") else "127.0.0.1"
+        return f"ws://{host}:{self.port}"
+
+    def start(self) -> int:
+        """Listen; returns the bound port. A taken port is a ConfigError naming it."""
+        self._thread.start()
+        future = asyncio.run_coroutine_threadsafe(self._serve(), self._loop)
+        try:
+            self._server = future.result(timeout=30)
+        except OSError as err:
+            self.close()
+            raise ConfigError(
+                f"openpi door: cannot listen on {self.host}:{self.config.port} ({err.strerror}); "
+                "choose another --openpi-port"
+            ) from None
+        self.port = int(self._server.sockets[0].getsockname()[1])
+        return self.port
+
+    async def _serve(self) -> Server:
+        return await serve(
+            self._handler,
+            self.host,
+            self.config.port,
+            compression=None,
+            process_request=self._process_request,
+            # Nothing larger than the largest request any served model takes is read;
+            # websockets closes such a connection with 1009 (message too big).
+            max_size=self.servicer.request_limit,
+            max_queue=2,  # a client has one request in flight: two frames bound its memory
+            open_timeout=self.servicer.config.first_message_s,
+            close_timeout=CLOSE_TIMEOUT_S,
+            logger=log,
+        )
+
+    # ------------------------------------------------------------------ handshake
+
+    def _status(self) -> str | None:
+        """Why no new work is taken now, or None."""
+        if self.servicer.draining.is_set():
+            return "the server is draining: retry elsewhere"
+        if not self.ready:
+            return "the server is starting: its models are warming up"
+        return None
+
+    def _refuse(self, connection: ServerConnection, code: http.HTTPStatus, text: str) -> Response:
+        grpc_code = "UNAUTHENTICATED" if code == http.HTTPStatus.UNAUTHORIZED else "UNAVAILABLE"
+        self.servicer.metrics.responses.labels(METHOD, grpc_code).inc()
+        return connection.respond(code, text + "\n")
+
+    def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
+        """Health, readiness, the API key, the model of the path, the connection limit:
+        answered with an HTTP status before any WebSocket frame."""
+        path = request.path.split("?", 1)[0]
+        status = self._status()
+        if path == HEALTH_PATH:
+            if status is None:
+                return connection.respond(http.HTTPStatus.OK, "OK\n")
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, status + "\n")
+        if status is not None:
+            return self._refuse(connection, http.HTTPStatus.SERVICE_UNAVAILABLE, status)
+        if self.tokens:
+            header = request.headers.get("Authorization")
+            if header is None:
+                return self._refuse(
+                    connection,
+                    http.HTTPStatus.UNAUTHORIZED,
+                    "missing API key: send the header 'Authorization: Api-Key <key>'",
+                )
+            scheme, _, key = header.partition(" ")
+            if scheme not in ("Api-Key", "Bearer") or not accepted(key, self.tokens):
+                return self._refuse(connection, http.HTTPStatus.UNAUTHORIZED, "invalid API key")
+        name = path.strip("/")
+        if name and name not in self.servicer.models:
+            served = ", ".join(sorted(self.servicer.models))
+            return connection.respond(
+                http.HTTPStatus.NOT_FOUND,
+                f"model {echo(name)} is not served; connect to / or to one of: {served}\n",
+            )
+        if len(self._connections) >= self.config.max_connections:
+            return self._refuse(
+                connection,
+                http.HTTPStatus.SERVICE_UNAVAILABLE,
+                f"too many connections (at most {self.config.max_connections}): retry later",
+            )
+        return None
+
+    # ------------------------------------------------------------------ connections
+
+    async def _handler(self, ws: ServerConnection) -> None:
+        self._connections.add(ws)
+        try:
+            # Handshakes in flight together can all pass the check in _process_request.
+            if len(self._connections) > self.config.max_connections:
+                limit = self.config.max_connections
+                await ws.close(CloseCode.TRY_AGAIN_LATER, f"too many connections (at most {limit})")
+                return
+            path = ws.request.path if ws.request is not None else "/"
+            handle = self.servicer.model(path.split("?", 1)[0].strip("/"))  # checked: it exists
+            names = tuple(o.name for o in handle.engine.spec.observations)
+            key_map = key_map_for(self.config.key_map, names)
+            await ws.send(msgpack_arrays.packb(policy_metadata(handle, key_map)))
+            await self._serve_connection(ws, _Connection(self.servicer, handle, key_map))
+        except ConnectionClosed:
+            pass
+        finally:
+            self._connections.discard(ws)
+
+    async def _serve_connection(self, ws: ServerConnection, connection: _Connection) -> None:
+        idle = self.config.idle_timeout_s
+        alive = lambda: ws.state is State.OPEN  # noqa: E731 (read from the pool's thread)
+        while True:
+            try:
+                raw = await asyncio.wait_for(ws.recv(), idle)
+            except asyncio.TimeoutError:
+                await ws.close(CloseCode.GOING_AWAY, f"no observation for {idle:g} s")
+                return
+            if self.servicer.draining.is_set():
+                await ws.close(CloseCode.GOING_AWAY, "the server is draining: reconnect elsewhere")
+                return
+            if isinstance(raw, str):
+                await self._fail(ws, invalid("text frame: send observations as binary msgpack"))
+                return
+            self._busy += 1
+            try:
+                loop = asyncio.get_running_loop()
+                reply = await loop.run_in_executor(self._pool, connection.answer, raw, alive)
+                await ws.send(reply)
+            except RequestError as err:
+                await self._fail(ws, err)
+                return
+            finally:
+                self._busy -= 1
+
+    async def _fail(self, ws: ServerConnection, err: RequestError) -> None:
+        """openpi's error: the message as a text frame, then close 1011."""
+        await ws.send(f"{err.code.name}: {err.message}")
+        await ws.close(CloseCode.INTERNAL_ERROR, f"{err.code.name}: see the previous text frame")
+
+    # ------------------------------------------------------------------ drain and close
+
+    def drain(self, grace_s: float) -> None:
+        """After the servicer stopped taking work: let replies on their way go out (within
+        ``grace_s``), then close every connection with 1001 (going away)."""
+        if self._server is None:
+            return
+        future = asyncio.run_coroutine_threadsafe(self._drain(grace_s), self._loop)
+        try:
+            future.result(timeout=grace_s + CLOSE_TIMEOUT_S + 1.0)
+        except futures.TimeoutError:
+            log.warning("openpi door: connections still open after the drain")
+
+    async def _drain(self, grace_s: float) -> None:
+        deadline = time.monotonic() + grace_s
+        while self._busy and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        assert self._server is not None
+        self._server.close(code=CloseCode.GOING_AWAY, reason="the server is draining")
+        await self._server.wait_closed()
+
+    def close(self) -> None:
+        """Stop at once (idempotent): connections closed, loop and pool ended."""
+        if self._server is not None and self._loop.is_running():
+            self.drain(0.0)
+        if self._loop.is_running():
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(timeout=1.0)
+        if not self._thread.is_alive() and not self._loop.is_closed():
+            self._loop.close()
+        self._pool.shutdown(wait=False, cancel_futures=True)
