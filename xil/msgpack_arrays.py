@@ -33,7 +33,7 @@ def _pack(obj: Any) -> Any:
             raise TensorError(f"dtype {obj.dtype} cannot be packed; supported: {', '.join(DTYPES)}")
         if isinstance(obj, np.generic):
             return {SCALAR: True, b"data": obj.item(), b"dtype": obj.dtype.str}
-        array = np.ascontiguousarray(obj)
+        array = np.asarray(obj, order="C")  # (ascontiguousarray makes 0-d arrays 1-d)
         return {
             ARRAY: True,
             b"data": array.tobytes(),
