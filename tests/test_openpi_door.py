@@ -390,3 +390,47 @@ def test_zero_d_arrays_keep_their_shape() -> None:
     assert packed[b"shape"] == []
     back = msgpack_arrays.unpackb(msgpack_arrays.packb({"hinge": np.asarray(np.float32(0.25))}))
     assert back["hinge"].shape == () and back["hinge"] == np.float32(0.25)
+
+
+def test_requests_share_the_metrics_and_batcher(tiny_door: PolicyServer) -> None:
+    """A door request is counted under method "openpi" and runs in the model's batcher
+    (its batch-size histogram), like a Predict."""
+    assert tiny_door.openpi is not None
+    registry = tiny_door.metrics.registry
+
+    def sample(name: str, labels: dict[str, str]) -> float:
+        return registry.get_sample_value(name, labels) or 0.0
+
+    ok, bad = {"method": "openpi", "code": "OK"}, {"method": "openpi", "code": "OUT_OF_RANGE"}
+    batches = ("xil_batch_size_count", {"model": "tiny"})
+    before = (sample("xil_responses_total", ok), sample("xil_responses_total", bad))
+    batched = sample(*batches)
+    message = {**_frame(5), "prompt": INSTRUCTIONS[0]}
+    with client(tiny_door.openpi.url) as (ws, _):
+        infer(ws, message)
+    with client(tiny_door.openpi.url) as (ws, _):
+        refused(ws, msgpack_arrays.packb({**message, "denoising_steps": 10_000}))
+    after = (sample("xil_responses_total", ok), sample("xil_responses_total", bad))
+    assert after == (before[0] + 1, before[1] + 1)
+    assert sample(*batches) == batched + 1
+
+
+def test_draining_refuses_new_connections_and_closes_open_ones(tiny_engine: Any) -> None:
+    config = ServerConfig(port=0, openpi=OpenpiConfig(port=0))
+    server = PolicyServer({"tiny": tiny_engine}, config).start()
+    assert server.openpi is not None
+    url = server.openpi.url
+    try:
+        with client(url) as (ws, _):
+            assert _get(url, "/healthz") == (200, "OK\n")
+            server.servicer.draining.set()  # what drain() does first
+            assert _get(url, "/healthz") == (503, "the server is draining: retry elsewhere\n")
+            with pytest.raises(InvalidStatus) as err, client(url):
+                pass
+            assert err.value.response.status_code == 503
+            server.drain(0.5)
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1001
+    finally:
+        server.stop()

@@ -198,10 +198,12 @@ class _Connection:
             for o in self.spec.observations
         )
 
-    def answer(self, raw: bytes, alive: Callable[[], bool]) -> bytes:
+    def answer(self, raw: bytes | str, alive: Callable[[], bool]) -> bytes:
         """One observation message -> the reply message; raises RequestError."""
         start = time.perf_counter()
         with self.servicer.call(METHOD):
+            if isinstance(raw, str):
+                raise invalid("text frame: send observations as binary msgpack frames")
             try:
                 message = msgpack_arrays.unpackb(raw, self.servicer.config.max_tensor_elements)
             except TensorTooLarge as err:
@@ -378,9 +380,6 @@ class OpenpiDoor:
                 return
             if self.servicer.draining.is_set():
                 await ws.close(CloseCode.GOING_AWAY, "the server is draining: reconnect elsewhere")
-                return
-            if isinstance(raw, str):
-                await self._fail(ws, invalid("text frame: send observations as binary msgpack"))
                 return
             self._busy += 1
             try:
