@@ -33,6 +33,7 @@ from tests.conftest import SPEC as TINY_SPEC
 from xil import msgpack_arrays
 from xil_server.checkpoint import read_json
 from xil_server.config import PolicySpec
+from xil_server.doors.openpi import announced_url
 from xil_server.runtime.engine import load_engine
 from xil_server.serving.config import ConfigError, OpenpiConfig, ServerConfig, load_server_config
 from xil_server.serving.process import spawn_server
@@ -69,13 +70,7 @@ def door(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Door]:
         args += ["--set", item]
     proc, target = spawn_server(args, stdout=subprocess.PIPE, text=True)
     assert proc.stdout is not None
-    url = ""
-    while not url:  # printed before the ready file is written: already in the pipe
-        line = proc.stdout.readline()
-        assert line, "xil serve printed no openpi door line"
-        if "openpi websocket door on " in line:
-            url = line.split(" on ", 1)[1].strip()
-    yield Door(proc, target, url)
+    yield Door(proc, target, announced_url(proc.stdout))
     if proc.poll() is None:
         proc.kill()
     proc.communicate(timeout=30)
@@ -434,3 +429,15 @@ def test_draining_refuses_new_connections_and_closes_open_ones(tiny_engine: Any)
         assert closed.value.rcvd is not None and closed.value.rcvd.code == 1001
     finally:
         server.stop()
+
+
+def test_a_taken_door_port_is_refused(tiny_engine: Any) -> None:
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        config = ServerConfig(port=0, openpi=OpenpiConfig(port=port))
+        with pytest.raises(ConfigError, match=f"127.0.0.1:{port}.*choose another --openpi-port"):
+            PolicyServer({"tiny": tiny_engine}, config).start()

@@ -32,7 +32,7 @@ import http
 import logging
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from concurrent import futures
 from dataclasses import dataclass
 from typing import Any
@@ -58,6 +58,16 @@ METHOD = "openpi"  # the method label of this door's requests in the metrics
 HEALTH_PATH = "/healthz"
 CLOSE_TIMEOUT_S = 2.0  # a client that never answers our close frame holds nothing longer
 MAX_SEED = 2**64 - 1  # RequestOptions.seed is a uint64
+ANNOUNCEMENT = "xil serve: openpi websocket door on "  # + the URL, before the ready file
+
+
+def announced_url(lines: Iterable[str]) -> str:
+    """The door's ``ws://`` URL from ``xil serve --openpi-port``'s standard output (e.g. a
+    spawned server's pipe, read once the server is ready: the line is already there)."""
+    for line in lines:
+        if line.startswith(ANNOUNCEMENT):
+            return line[len(ANNOUNCEMENT) :].strip()
+    raise RuntimeError("xil serve announced no openpi door (was --openpi-port given?)")
 
 
 @dataclass(frozen=True)

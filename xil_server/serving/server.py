@@ -79,7 +79,9 @@ def serve(config: ServerConfig, ready_file: Path | None = None) -> None:
     scheme = "tls" if config.tls else "insecure"
     print(f"xil serve: {names} listening on {config.host}:{server.port} ({scheme})", flush=True)
     if server.openpi is not None:
-        print(f"xil serve: openpi websocket door on {server.openpi.url}", flush=True)
+        from xil_server.doors.openpi import ANNOUNCEMENT
+
+        print(f"{ANNOUNCEMENT}{server.openpi.url}", flush=True)
     if server.metrics_port is not None:
         print(f"xil serve: metrics on http://{config.metrics_host}:{server.metrics_port}/metrics")
     if ready_file is not None:

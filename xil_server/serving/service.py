@@ -557,9 +557,9 @@ class PolicyServer:
         reflection.enable_server_reflection(
             (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server
         )
+        self.openpi = self._openpi_door()  # before _bind: a failed bind closes it
         self.port = self._bind(f"{config.host}:{config.port}")
         self.metrics_port: int | None = None
-        self.openpi = self._openpi_door()
 
     def _openpi_door(self) -> OpenpiDoor | None:
         """openpi's websocket protocol over this servicer (``openpi.port``), or None."""
