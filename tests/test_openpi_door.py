@@ -347,6 +347,11 @@ def test_history_frames_and_windows_match_predict(tiny_door: PolicyServer) -> No
             got = infer(ws, {**message, "prompt": prompt, "seed": seed})["actions"]
             expected = grpc.predict(window, seed=seed, instruction=prompt).actions
             assert np.abs(got - expected).max() <= 1e-6, seed
+    with client(tiny_door.openpi.url) as (ws, _):  # a frame is checked before it is stacked
+        infer(ws, {**f1, "prompt": prompt})
+        half = {**f2, "eef_pos": f2["eef_pos"].astype(np.float16), "prompt": prompt}
+        text = refused(ws, msgpack_arrays.packb(half))
+    assert "'eef_pos' has dtype float16, expected float32" in text
 
 
 def test_key_map_and_instruction(tiny_door: PolicyServer) -> None:

@@ -51,7 +51,13 @@ from xil_server.serving.auth import accepted
 from xil_server.serving.config import OPENPI_REQUEST_KEYS, ConfigError, OpenpiConfig
 from xil_server.serving.service import Caller, ModelHandle, PolicyServicer
 from xil_server.serving.sessions import Session
-from xil_server.serving.validation import MAX_ECHO_ITEMS, RequestError, echo, invalid
+from xil_server.serving.validation import (
+    MAX_ECHO_ITEMS,
+    RequestError,
+    decode_frame,
+    echo,
+    invalid,
+)
 
 log = logging.getLogger("xil.serve.openpi")
 METHOD = "openpi"  # the method label of this door's requests in the metrics
@@ -208,6 +214,18 @@ class _Connection:
             for o in self.spec.observations
         )
 
+    def _window(self, frame: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The connection's last frames and ``frame``, (T, *frame) per key. The frame is
+        checked first: stacked with earlier ones, a wrong dtype could be cast away."""
+        engine = self.handle.engine
+        checked = decode_frame(
+            frame,
+            engine.spec,
+            self.servicer.config.max_tensor_elements,
+            engine.normalizer.observations,
+        )
+        return {k: v[0] for k, v in self.history.window(checked).items()}
+
     def answer(self, raw: bytes | str, alive: Callable[[], bool]) -> bytes:
         """One observation message -> the reply message; raises RequestError."""
         start = time.perf_counter()
@@ -226,7 +244,7 @@ class _Connection:
             frame = self._is_frame(request.observations)
             observations = request.observations
             if frame:  # (T, *frame) per key from the connection's history and this frame
-                observations = {k: v[0] for k, v in self.history.window(observations).items()}
+                observations = self._window(observations)
             answer = self.servicer.infer(
                 self.handle.name,
                 observations,
