@@ -87,6 +87,11 @@ class OpenpiRequest:
     reset: bool
 
 
+def _path(target: str) -> str:
+    """The path of a request target (without its query): ``/`` or ``/<model>``."""
+    return target.split("?", 1)[0]
+
+
 def key_map_for(key_map: Mapping[str, str], names: tuple[str, ...]) -> dict[str, str]:
     """The entries of ``key_map`` that name one of the model's observation keys."""
     return {openpi: ours for openpi, ours in key_map.items() if ours in names}
@@ -275,7 +280,7 @@ class OpenpiDoor:
     ) -> None:
         self.servicer = servicer
         self.config = config
-        self.host = config.host or host
+        self.host = (config.host or host).strip("[]")  # asyncio takes "::", not "[::]"
         self.tokens = tokens
         self.ready = False  # set once every model has warmed up
         self.port: int | None = None
@@ -290,8 +295,8 @@ class OpenpiDoor:
 
     @property
     def url(self) -> str:
-        host = self.host if self.host not in ("0.0.0.0", "::", "[::]") else "127.0.0.1"
-        return f"ws://{host}:{self.port}"
+        host = self.host if self.host not in ("0.0.0.0", "::") else "127.0.0.1"
+        return f"ws://[{host}]:{self.port}" if ":" in host else f"ws://{host}:{self.port}"
 
     def start(self) -> int:
         """Listen; returns the bound port. A taken port is a ConfigError naming it."""
@@ -342,7 +347,7 @@ class OpenpiDoor:
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
         """Health, readiness, the API key, the model of the path, the connection limit:
         answered with an HTTP status before any WebSocket frame."""
-        path = request.path.split("?", 1)[0]
+        path = _path(request.path)
         status = self._status()
         if path == HEALTH_PATH:
             if status is None:
@@ -386,8 +391,8 @@ class OpenpiDoor:
                 limit = self.config.max_connections
                 await ws.close(CloseCode.TRY_AGAIN_LATER, f"too many connections (at most {limit})")
                 return
-            path = ws.request.path if ws.request is not None else "/"
-            handle = self.servicer.model(path.split("?", 1)[0].strip("/"))  # checked: it exists
+            path = _path(ws.request.path if ws.request is not None else "/")
+            handle = self.servicer.model(path.strip("/"))  # _process_request checked the name
             names = tuple(o.name for o in handle.engine.spec.observations)
             key_map = key_map_for(self.config.key_map, names)
             await ws.send(msgpack_arrays.packb(policy_metadata(handle, key_map)))
