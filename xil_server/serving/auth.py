@@ -25,6 +25,14 @@ def _token(metadata: Any) -> str | None:
     return None
 
 
+def accepted(token: str | None, tokens: frozenset[str]) -> bool:
+    """Whether ``token`` is one of ``tokens``: constant-time comparison against each (every
+    door checks its credentials here)."""
+    return token is not None and any(
+        hmac.compare_digest(token.encode(), t.encode()) for t in tokens
+    )
+
+
 class TokenAuthInterceptor(grpc.ServerInterceptor):
     def __init__(
         self,
@@ -36,19 +44,13 @@ class TokenAuthInterceptor(grpc.ServerInterceptor):
         self.on_refusal = on_refusal
         self.open_methods = frozenset(open_methods)
 
-    def _valid(self, token: str | None) -> bool:
-        # Constant-time comparison against every accepted token.
-        return token is not None and any(
-            hmac.compare_digest(token.encode(), t.encode()) for t in self.tokens
-        )
-
     def intercept_service(self, continuation, handler_call_details):
         method = handler_call_details.method
         handler = continuation(handler_call_details)
         if handler is None or method.startswith(OPEN_PREFIXES) or method in self.open_methods:
             return handler
         token = _token(handler_call_details.invocation_metadata)
-        if self._valid(token):
+        if accepted(token, self.tokens):
             return handler
         self.on_refusal(method)
         message = (
