@@ -10,6 +10,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from xil_cli.realtime import add_realtime_flags, realtime_options
+
 
 def _demos(args: argparse.Namespace) -> int:
     from clients.sim.env import EnvOptions
@@ -174,6 +176,7 @@ def _run_options(args: argparse.Namespace) -> dict[str, Any]:
         "denoising_steps": args.denoising_steps,
         "execute": args.execute,
         "workers": args.workers,
+        "realtime": realtime_options(args),
     }
 
 
@@ -437,6 +440,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="depth cameras of a model's point cloud (default agentview,sideview)",
     )
     add_connection_flags(p)
+    add_realtime_flags(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_eval)
 

@@ -25,6 +25,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from clients.client import PolicyClient
+from clients.realtime.base import RealtimeOptions
+from clients.realtime.loop import realtime_rows, realtime_summary, run_realtime_episode
 
 
 @dataclass
@@ -37,6 +39,9 @@ class RunOptions:
     denoising_steps: int | None = None
     execute: int | None = None  # actions executed per chunk; None = the whole chunk
     workers: int = 1  # episodes in parallel processes
+    # xil eval --realtime: a simulated clock on which latency costs control periods, and the
+    # execution strategy (clients.realtime); None: the synchronous runner below.
+    realtime: RealtimeOptions | None = None
     # How to reach a secured server (PolicyClient's arguments): a bearer token, the PEM CA of
     # the server's certificate (TLS) and a client certificate and key (mutual TLS).
     token: str | None = None
@@ -115,7 +120,12 @@ def run_episode(
     inside a chunk with ``predict=False`` (appended to the history, no chunk computed);
     sending only the frame that asks for the next chunk would leave the window's frames a
     chunk apart. With a history of 1 those frames would be discarded unseen: not sent.
+
+    With ``options.realtime`` the episode runs on a simulated clock instead
+    (``clients.realtime.loop``: latency costs control periods, a strategy splices chunks).
     """
+    if options.realtime is not None:
+        return run_realtime_episode(client, sim, env, episode, options)
     send_every_frame = client.info.obs_history > 1
     obs = sim.reset(env, episode)
     latencies: list[float] = []
@@ -245,6 +255,7 @@ def summarize(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     low, high = wilson_interval(successes, len(episodes))
     lengths = [e["length"] for e in episodes]
     won = [e["length"] for e in episodes if e["success"]]
+    realtime = {"realtime": realtime_summary(episodes)} if _is_realtime(episodes) else {}
     return {
         "success_rate": successes / max(1, len(episodes)),
         "successes": successes,
@@ -254,7 +265,12 @@ def summarize(episodes: list[dict[str, Any]]) -> dict[str, Any]:
         "mean_success_length": float(np.mean(won)) if won else math.nan,
         "latency_ms": percentiles(latencies),
         "requests": len(latencies),
+        **realtime,
     }
+
+
+def _is_realtime(episodes: list[dict[str, Any]]) -> bool:
+    return bool(episodes) and "idle_steps" in episodes[0]
 
 
 def model_report(info: Any) -> dict[str, Any]:
@@ -267,8 +283,12 @@ def model_report(info: Any) -> dict[str, Any]:
     }
 
 
+# Per-request lists: in the report's summary statistics, not in its per-episode rows.
+_REQUEST_LISTS = ("latencies_ms", "effective_latencies_ms")
+
+
 def per_episode(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    return [{k: v for k, v in e.items() if k != "latencies_ms"} for e in episodes]
+    return [{k: v for k, v in e.items() if k not in _REQUEST_LISTS} for e in episodes]
 
 
 def episode_report(
@@ -310,6 +330,7 @@ def print_summary(
         ("denoising steps", str(report["denoising_steps"])),
         ("success rate", success_text(report)),
         *more,
+        *(realtime_rows(report) if "realtime" in report else []),
         ("mean episode length", f"{report['mean_episode_length']:.1f} steps"),
         ("round trip p50/p95/p99", f"{lat['p50']:.2f} / {lat['p95']:.2f} / {lat['p99']:.2f} ms"),
         ("requests", str(report["requests"])),
