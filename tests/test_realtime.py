@@ -23,7 +23,8 @@ import pytest
 
 import clients.client
 from clients.client import PolicyClient
-from clients.realtime import RealtimeOptions, make_strategy
+from clients.realtime import RealtimeOptions
+from clients.realtime.async_ import AsyncStrategy
 from clients.realtime.base import AGGREGATORS, LatencyModel, delay_steps, hold_action
 from clients.realtime.bid import closest
 from clients.realtime.ensemble import ensemble_weights
@@ -276,7 +277,7 @@ def test_aggregators_are_lerobots() -> None:
 def test_async_merge_aligns_the_chunk_with_the_queue() -> None:
     """Queue [q0, q1]; a chunk [n0..n3] with 2 motion actions since its request: n2, n3 are
     the steps of q0, q1 (merged 0.3 old + 0.7 new), nothing beyond."""
-    strategy = make_strategy(RealtimeOptions(strategy="async"), 4, 1)
+    strategy = AsyncStrategy(RealtimeOptions(strategy="async"), 4, 1)
     strategy.queue.extend([np.array([10.0]), np.array([20.0])])
     strategy.deliver([np.array([[0.0], [1.0], [2.0], [3.0]])], executed=2)
     assert [float(a[0]) for a in strategy.queue] == pytest.approx(
