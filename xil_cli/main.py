@@ -1,4 +1,5 @@
-"""``xil demos | train | export | serve | eval | record | info | sweep | sweep-table``."""
+"""``xil demos | train | export | serve | eval | record | info | sweep | sweep-table |
+realtime-study``."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from xil_cli.realtime import add_realtime_flags, realtime_options
+from xil_cli.realtime import add_realtime_flags, add_study_flags, realtime_options
 
 
 def _demos(args: argparse.Namespace) -> int:
@@ -269,6 +270,12 @@ def _sweep_table(args: argparse.Namespace) -> int:
     return 0
 
 
+def _realtime_study(args: argparse.Namespace) -> int:
+    from xil_cli.realtime_study import study_from_args
+
+    return study_from_args(args, _command_line(args))
+
+
 def _export(args: argparse.Namespace) -> int:
     from xil_server.export.onnx import export_model
 
@@ -479,6 +486,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", type=Path, required=True, help="writes OUT.md and OUT.json")
     p.set_defaults(func=_sweep_table)
+
+    p = sub.add_parser(
+        "realtime-study", help="success and completion time against latency, every strategy"
+    )
+    add_study_flags(p)
+    p.set_defaults(func=_realtime_study)
 
     p = sub.add_parser("export", help="export a checkpoint to ONNX (served without torch)")
     p.add_argument("--model", type=Path, required=True, help="checkpoint directory")

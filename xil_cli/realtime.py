@@ -1,11 +1,15 @@
-"""``xil eval --realtime`` flags (docs/realtime.md): a simulated clock on which latency costs
+"""``xil eval --realtime`` and ``xil realtime-study`` flags (docs/realtime.md): a simulated clock on which latency costs
 control periods, and the execution strategy (``clients.realtime``)."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from clients.realtime.base import AGGREGATORS, LATENCY_MODES, STRATEGIES, RealtimeOptions
+
+# The study's latencies (ms): 200 ms is 4 control periods at 20 Hz.
+LATENCIES_MS = (0, 50, 100, 200, 300, 400)
 
 
 def add_realtime_flags(p: argparse.ArgumentParser) -> None:
@@ -76,3 +80,23 @@ def realtime_options(args: argparse.Namespace) -> RealtimeOptions | None:
         rtc_horizon=args.rtc_horizon,
         rtc_method=args.rtc_method,
     )
+
+
+def add_study_flags(p: argparse.ArgumentParser) -> None:
+    """`xil realtime-study`: where, which cells, how many episodes, which server."""
+    p.add_argument("--out", type=Path, default=Path("results/realtime"), help="OUT.md, OUT/cells/")
+    p.add_argument(
+        "--strategies", default="", help="comma-separated (default: all the client supports)"
+    )
+    p.add_argument(
+        "--latencies", default=",".join(map(str, LATENCIES_MS)), help="ms, comma-separated"
+    )
+    p.add_argument("--episodes", type=int, default=10, help="per cell (a rerun tops cells up)")
+    p.add_argument("--seed-start", type=int, default=100_000)
+    p.add_argument("--horizon", type=int, default=200)
+    p.add_argument("--server", default="", help="evaluate this server (default: spawn xil serve)")
+    p.add_argument("--model", type=Path, default=Path("models/lift-state-beso"))
+    p.add_argument("--model-name", default="", help="model to ask --server for")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--bid-samples", type=int, default=4)
+    p.add_argument("--quiet", action="store_true")

@@ -201,7 +201,9 @@ def run_realtime_episode(
         "idle_steps": idle,
         "requests": len(clock.delays),
         "mean_delay_steps": float(np.mean(clock.delays)) if clock.delays else 0.0,
-        **smoothness(executed, period),
+        # The robot is at rest before its first action: that first jump counts too, whatever
+        # the latency (otherwise an idle start would add a jump a 0 ms start never has).
+        **smoothness([hold_action(None, int(info.action_dim)), *executed], period),
     }
 
 

@@ -1,0 +1,259 @@
+"""``xil realtime-study`` (docs/realtime.md): success and completion time against injected
+latency for every execution strategy, on a model served by ``xil serve``.
+
+Each cell (strategy, latency) runs ``xil eval --realtime`` episodes with the injected latency
+alone (``latency="injected"``: the loopback round trip, a few ms on a shared machine, would
+add a noisy period to every request) and stores its per-episode rows in
+``OUT/cells/<strategy>_<ms>.json``. A rerun resumes: a cell with fewer episodes than asked
+runs only the missing seeds, so a study can be grown by rerunning with more ``--episodes``.
+Then OUT.md (the table), OUT.json and the plots OUT_success.png, OUT_completion.png and
+OUT_smoothness.png are written.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clients.realtime.base import STRATEGIES, RealtimeOptions
+from clients.sim.runner import wilson_interval
+from xil_cli.realtime import LATENCIES_MS
+
+
+@dataclass
+class StudyConfig:
+    out: Path  # OUT.md, OUT.json, OUT_*.png, and OUT/cells/
+    strategies: tuple[str, ...]
+    latencies_ms: tuple[float, ...] = LATENCIES_MS
+    episodes: int = 10
+    seed_start: int = 100_000
+    horizon: int = 200
+    task: str = "Lift"
+    server: str = ""  # "" = spawn `xil serve --model MODEL` on a free loopback port
+    model: Path = Path("models/lift-state-beso")
+    model_name: str = ""
+    workers: int = 1
+    bid_samples: int = 4
+    command: str = ""
+
+    def cell_path(self, strategy: str, latency: float) -> Path:
+        return self.out / "cells" / f"{strategy}_{latency:g}ms.json"
+
+
+@contextmanager
+def _server(cfg: StudyConfig) -> Iterator[str]:
+    """The target to evaluate: ``cfg.server``, or a spawned ``xil serve`` with the defaults."""
+    if cfg.server:
+        yield cfg.server
+        return
+    from xil_server.serving.process import spawn_server
+
+    proc, target = spawn_server(["--model", str(cfg.model), "--port", "0"], env=dict(os.environ))
+    try:
+        yield target
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def run_cell(cfg: StudyConfig, target: str, strategy: str, latency: float) -> dict[str, Any]:
+    """The cell's stored rows, topped up to ``cfg.episodes``."""
+    from clients.sim.evaluate import EvalConfig, evaluate
+
+    path = cfg.cell_path(strategy, latency)
+    cell = json.loads(path.read_text()) if path.exists() else {"per_episode": []}
+    have = len(cell["per_episode"])
+    if have < cfg.episodes:
+        rt = RealtimeOptions(
+            strategy=strategy,
+            inject_latency_ms=f"{latency:g}",
+            latency="injected",
+            bid_samples=cfg.bid_samples,
+        )
+        report = evaluate(
+            EvalConfig(
+                server=target,
+                model=cfg.model_name,
+                task=cfg.task,
+                episodes=cfg.episodes - have,
+                seed_start=cfg.seed_start + have,
+                horizon=cfg.horizon,
+                workers=cfg.workers,
+                realtime=rt,
+            ),
+            progress=False,
+        )
+        cell = {
+            "strategy": strategy,
+            "latency_ms": latency,
+            "model": report["model"],
+            "realtime": report["config"]["realtime"],
+            "per_episode": cell["per_episode"] + report["per_episode"],
+        }
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(cell, indent=1) + "\n")
+    cell["per_episode"] = cell["per_episode"][: cfg.episodes]
+    return cell
+
+
+def _mean(values: list[float]) -> float:
+    return float(np.mean(values)) if values else math.nan
+
+
+def cell_stats(cell: dict[str, Any]) -> dict[str, Any]:
+    """One row of the table, from the cell's per-episode rows."""
+    rows = cell["per_episode"]
+    n, wins = len(rows), sum(r["success"] for r in rows)
+    low, high = wilson_interval(wins, n)
+    return {
+        "strategy": cell["strategy"],
+        "latency_ms": cell["latency_ms"],
+        "episodes": n,
+        "successes": wins,
+        "success_rate": wins / max(1, n),
+        "success_ci95": [low, high],
+        "mean_completion_s": _mean([r["time_s"] for r in rows if r["success"]]),
+        "mean_idle_steps": _mean([r["idle_steps"] for r in rows]),
+        "jump_max": max((r["jump_max"] for r in rows), default=math.nan),
+        "jump_mean": _mean([r["jump_mean"] for r in rows]),
+        "jerk_rms": _mean([r["jerk_rms"] for r in rows]),
+    }
+
+
+def table(stats: list[dict[str, Any]], cfg: StudyConfig) -> list[str]:
+    lines = [
+        "| strategy | latency ms | success | 95 % CI | completion s | idle steps | jump max | "
+        "jump mean | jerk rms /s² |",
+        "| --- |" + " ---: |" * 8,
+    ]
+    for s in stats:
+        low, high = s["success_ci95"]
+        lines.append(
+            f"| {s['strategy']} | {s['latency_ms']:g} | {100 * s['success_rate']:.0f} % "
+            f"({s['successes']}/{s['episodes']}) | {100 * low:.0f}-{100 * high:.0f} % | "
+            f"{s['mean_completion_s']:.2f} | {s['mean_idle_steps']:.1f} | {s['jump_max']:.2f} | "
+            f"{s['jump_mean']:.3f} | {s['jerk_rms']:.0f} |"
+        )
+    return lines
+
+
+def plot(stats: list[dict[str, Any]], cfg: StudyConfig) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, no display
+    import matplotlib.pyplot as plt
+
+    figures = {
+        "success": ("success rate (%)", lambda s: 100 * s["success_rate"]),
+        "completion": ("mean completion time of successes (s)", lambda s: s["mean_completion_s"]),
+        "smoothness": ("mean jump |a_t - a_{t-1}| (arm dims)", lambda s: s["jump_mean"]),
+    }
+    paths = []
+    for name, (label, value) in figures.items():
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for strategy in cfg.strategies:
+            mine = [s for s in stats if s["strategy"] == strategy]
+            ax.plot([s["latency_ms"] for s in mine], [value(s) for s in mine], "o-", label=strategy)
+        ax.set_xlabel("injected latency (ms)")
+        ax.set_ylabel(label)
+        ax.set_title(f"{cfg.task}: {label.split(' (')[0]}")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        path = cfg.out.with_name(f"{cfg.out.name}_{name}.png")
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def default_strategies() -> tuple[str, ...]:
+    """Every strategy; rtc only where the client can send a prefix (the RTC server API)."""
+    from clients import client
+
+    return tuple(s for s in STRATEGIES if s != "rtc" or hasattr(client, "RtcPrefix"))
+
+
+def study_from_args(args: Any, command: str) -> int:
+    """``xil realtime-study`` (its flags in ``add_study_flags``)."""
+    cfg = StudyConfig(
+        out=args.out,
+        strategies=tuple(s for s in args.strategies.split(",") if s) or default_strategies(),
+        latencies_ms=tuple(float(v) for v in args.latencies.split(",") if v),
+        episodes=args.episodes,
+        seed_start=args.seed_start,
+        horizon=args.horizon,
+        server=args.server,
+        model=args.model,
+        model_name=args.model_name,
+        workers=args.workers,
+        bid_samples=args.bid_samples,
+        command=command,
+    )
+    unknown = [s for s in cfg.strategies if s not in STRATEGIES]
+    if unknown:
+        raise ValueError(
+            f"--strategies {', '.join(unknown)}: expected some of {', '.join(STRATEGIES)}"
+        )
+    run_study(cfg, progress=not args.quiet)
+    print(
+        f"xil realtime-study: {cfg.out.with_suffix('.md')}, {cfg.out.with_suffix('.json')}, plots"
+    )
+    return 0
+
+
+def run_study(cfg: StudyConfig, progress: bool = True) -> list[dict[str, Any]]:
+    stats = []
+    model: dict[str, Any] = {}
+    with _server(cfg) as target:
+        for strategy in cfg.strategies:
+            for latency in cfg.latencies_ms:
+                cell = run_cell(cfg, target, strategy, latency)
+                stats.append(cell_stats(cell))
+                if progress:
+                    print(table([stats[-1]], cfg)[-1], flush=True)
+                model = cell.get("model", {})
+    write_results(cfg, stats, model)
+    return stats
+
+
+def write_results(cfg: StudyConfig, stats: list[dict[str, Any]], model: dict[str, Any]) -> None:
+    from xil_cli.record import git_commit
+
+    cfg.out.parent.mkdir(parents=True, exist_ok=True)
+    pngs = plot(stats, cfg)
+    episodes = sorted({s["episodes"] for s in stats})
+    md = [
+        f"# Real-time execution on {cfg.task}: success and completion time against latency",
+        "",
+        f"Written by `{cfg.command}` (docs/realtime.md) at commit {git_commit()}.",
+        f"Model: {model.get('name', '?')} ({model.get('runtime', '?')}), served by `xil serve` "
+        f"with the default settings. {', '.join(map(str, episodes))} episodes per cell (seeds "
+        f"from {cfg.seed_start}), horizon {cfg.horizon} control steps at the model's control "
+        "rate. Latency: the injected value alone, fixed per request; the environment advances "
+        "one control period per executed action and holds its pose while the queue is dry "
+        "(idle steps). Completion time: simulated seconds of the successful episodes. Jumps: "
+        "L2 norm of a_t - a_{t-1} over the arm dims (holds included); jerk: RMS second "
+        "difference / period².",
+        "",
+        *table(stats, cfg),
+        "",
+        *(f"![{p.stem}]({p.name})" for p in pngs),
+        "",
+    ]
+    cfg.out.with_suffix(".md").write_text("\n".join(md))
+    cfg.out.with_suffix(".json").write_text(
+        json.dumps({"command": cfg.command, "model": model, "cells": stats}, indent=2) + "\n"
+    )
