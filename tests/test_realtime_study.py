@@ -1,0 +1,54 @@
+"""``xil realtime-study``: cells run real Lift episodes of the shipped model on the real
+server, are stored per cell and resumed (a rerun with more episodes runs only the missing
+seeds), and the table, JSON and PNG plots are written from the stored rows."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import SHIPPED_MODEL
+from xil_cli.realtime_study import StudyConfig, cell_stats, run_study
+from xil_server.runtime.engine import load_engine
+from xil_server.serving.config import ServerConfig
+from xil_server.serving.service import PolicyServer
+
+
+@pytest.fixture(scope="module")
+def target() -> Iterator[str]:
+    srv = PolicyServer({"shipped": load_engine(SHIPPED_MODEL)}, ServerConfig(port=0)).start()
+    yield srv.target
+    srv.stop()
+
+
+def test_study_writes_and_resumes(target: str, tmp_path: Path) -> None:
+    out = tmp_path / "realtime"
+    cfg = StudyConfig(
+        out=out, strategies=("sync",), latencies_ms=(0, 100), episodes=1,
+        horizon=12, server=target, command="xil realtime-study (test)",
+    )  # fmt: skip
+    run_study(cfg, progress=False)
+    cell_file = cfg.cell_path("sync", 100)
+    cell = json.loads(cell_file.read_text())
+    assert [r["seed"] for r in cell["per_episode"]] == [100_000]
+    cell["per_episode"][0]["marker"] = "kept"  # a rerun must not recompute stored episodes
+    cell_file.write_text(json.dumps(cell))
+
+    cfg.episodes = 2
+    stats = run_study(cfg, progress=False)
+    cell = json.loads(cell_file.read_text())
+    assert [r["seed"] for r in cell["per_episode"]] == [100_000, 100_001]
+    assert cell["per_episode"][0]["marker"] == "kept"
+    # sync at 100 ms, 12 steps of chunks of 10: holds 0-1, chunk at 2-11: 2 idle steps
+    assert [r["idle_steps"] for r in cell["per_episode"]] == [2, 2]
+    row = next(s for s in stats if (s["strategy"], s["latency_ms"]) == ("sync", 100))
+    assert row == cell_stats(cell) and row["episodes"] == 2 and row["mean_idle_steps"] == 2
+
+    md = out.with_suffix(".md").read_text()
+    assert "| sync | 100 | 0 % (0/2) |" in md and "2 episodes per cell" in md
+    assert len(json.loads(out.with_suffix(".json").read_text())["cells"]) == 2
+    for name in ("success", "completion", "smoothness"):
+        assert (tmp_path / f"realtime_{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
