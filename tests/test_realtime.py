@@ -148,6 +148,9 @@ def test_sync_idles_ceil_latency_steps_per_chunk(target: str) -> None:
     after = hold_action(c0[-1].astype(np.float32), 7)  # the last gripper command kept
     assert after[-1] == np.float32(c0[-1, -1]) and not after[:-1].any()
     _assert_rows(sim.actions, [opening] * 3 + list(c0) + [after] * 3 + list(c7))
+    # Smoothness from the first motion on: the holds between chunks count, the first three not.
+    expected = smoothness(list(c0) + [after] * 3 + list(c7), 0.05)
+    assert {k: result[k] for k in expected} == pytest.approx(expected, rel=1e-6)
 
 
 def test_async_splices_at_the_delay_and_idles_when_dry(target: str) -> None:

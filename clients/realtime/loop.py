@@ -159,6 +159,7 @@ def run_realtime_episode(
     in_flight: list[_InFlight] = []
     executed: list[np.ndarray] = []
     last: np.ndarray | None = None
+    first_motion: int | None = None  # the step of the first action that was not a hold
     motion = idle = steps = 0
     success = False
     obs = sim.reset(env, episode)
@@ -187,6 +188,7 @@ def run_realtime_episode(
                 action, idle = hold_action(last, int(info.action_dim)), idle + 1
             else:
                 motion, last = motion + 1, action
+                first_motion = steps if first_motion is None else first_motion
             executed.append(action)
             obs = sim.step(env, np.asarray(action, dtype=np.float64))
             steps += 1
@@ -201,9 +203,9 @@ def run_realtime_episode(
         "idle_steps": idle,
         "requests": len(clock.delays),
         "mean_delay_steps": float(np.mean(clock.delays)) if clock.delays else 0.0,
-        # The robot is at rest before its first action: that first jump counts too, whatever
-        # the latency (otherwise an idle start would add a jump a 0 ms start never has).
-        **smoothness([hold_action(None, int(info.action_dim)), *executed], period),
+        # From the first motion on: the holds while the first chunk is on its way and the
+        # start from rest are the same at every latency and strategy, not a chunk boundary.
+        **smoothness(executed[first_motion:] if first_motion is not None else [], period),
     }
 
 
