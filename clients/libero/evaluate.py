@@ -11,6 +11,9 @@ a sampling head draws the same noise for the same episode in every run.
 Before the first episode the served model's observations (``GetPolicyInfo``) are checked
 against what every selected task produces: a model asking for a key the suite cannot produce
 is refused with the keys named. Cameras are rendered at the sizes the model declares.
+
+``--realtime`` and ``--strategy`` work here as in robosuite (docs/realtime.md): the runner
+runs the same ``clients.realtime`` strategies, which need numpy + grpcio only.
 """
 
 from __future__ import annotations

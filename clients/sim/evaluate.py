@@ -12,6 +12,10 @@ low-dim keys, the cameras of its ``<camera>_image`` / ``<camera>_depth`` keys at
 a ``pointcloud`` of its N points (``clients.sim.env.env_options_for``). With ``workers`` > 1
 the episodes run in that many processes, each with its own environment, client and streams;
 the per-episode results are merged into one report, ordered by seed as with one worker.
+
+With ``realtime`` (``xil eval --realtime``, docs/realtime.md) the episodes run on a simulated
+clock on which latency costs control periods, under an execution strategy
+(``clients.realtime``); the report adds completion time, idle steps and smoothness.
 """
 
 from __future__ import annotations
