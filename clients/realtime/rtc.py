@@ -26,20 +26,23 @@ class RtcStrategy(QueueStrategy):
         executed = self.chunk_length - len(self.queue)
         return now.in_flight == 0 and executed >= max(self.min_horizon(), now.expected_delay)
 
-    def prefix(self, now: Now) -> object | None:
-        """The RtcPrefix of a request now; None with an empty queue (a plain request)."""
+    def prefix(self, now: Now, model_chunk: int) -> object | None:
+        """The RtcPrefix of a request now; None with an empty queue (a plain request).
+        ``model_chunk``: the model's H (``chunk_length`` may be ``--execute``'s, shorter)."""
         if not self.queue:
             return None
         actions = np.stack(list(self.queue)).astype(np.float32)  # (n, action_dim)
         n = len(actions)
         delay = min(now.expected_delay, n)  # the frozen actions must come from the prefix
-        horizon = max(self.chunk_length - n, delay)  # s: H - s = n, the overlap; d <= s
+        # s with H - s = n: the free tail starts where the prefix ends. The request rule makes
+        # chunk_length - n >= expected delay, so d <= s <= H.
+        horizon = model_chunk - n
         return client_module.RtcPrefix(  # type: ignore[attr-defined]
             actions=actions, delay=delay, horizon=horizon, method=self.options.rtc_method
         )
 
     def request(self, obs: dict[str, np.ndarray], now: Now, server: Server) -> list[np.ndarray]:
-        return [server.chunk(obs, prefix=self.prefix(now))]
+        return [server.chunk(obs, prefix=self.prefix(now, server.chunk_length))]
 
     def deliver(self, chunks: Sequence[np.ndarray], executed: int) -> None:
         self.replace(chunks[0], executed)
