@@ -124,7 +124,9 @@ def cell_stats(cell: dict[str, Any]) -> dict[str, Any]:
         "successes": wins,
         "success_rate": wins / max(1, n),
         "success_ci95": [low, high],
-        "mean_completion_s": _mean([r["time_s"] for r in rows if r["success"]]),
+        "mean_completion_s": _mean(won := [r["time_s"] for r in rows if r["success"]]),
+        # the median too: with few episodes one late success moves the mean by a period or ten
+        "median_completion_s": float(np.median(won)) if won else math.nan,
         "mean_idle_steps": _mean([r["idle_steps"] for r in rows]),
         "jump_max": max((r["jump_max"] for r in rows), default=math.nan),
         "jump_mean": _mean([r["jump_mean"] for r in rows]),
@@ -132,18 +134,35 @@ def cell_stats(cell: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def add_ratios(stats: list[dict[str, Any]]) -> None:
+    """Each row's mean completion time over its strategy's at 0 ms (issue 12's criterion:
+    at most 1.15 at 200 ms), and its success minus that of 0 ms in points (within 5)."""
+    base = {s["strategy"]: s for s in stats if s["latency_ms"] == 0}
+    for s in stats:
+        zero = base.get(s["strategy"])
+        s["completion_ratio_vs_0ms"] = (
+            s["mean_completion_s"] / zero["mean_completion_s"] if zero else math.nan
+        )
+        s["success_points_vs_0ms"] = (
+            100 * (s["success_rate"] - zero["success_rate"]) if zero else math.nan
+        )
+
+
 def table(stats: list[dict[str, Any]], cfg: StudyConfig) -> list[str]:
     lines = [
-        "| strategy | latency ms | success | 95 % CI | completion s | idle steps | jump max | "
-        "jump mean | jerk rms /s² |",
-        "| --- |" + " ---: |" * 8,
+        "| strategy | latency ms | success | vs 0 ms | 95 % CI | completion s mean / median | "
+        "vs 0 ms | idle steps | jump max | jump mean | jerk rms /s² |",
+        "| --- |" + " ---: |" * 10,
     ]
     for s in stats:
         low, high = s["success_ci95"]
         lines.append(
             f"| {s['strategy']} | {s['latency_ms']:g} | {100 * s['success_rate']:.0f} % "
-            f"({s['successes']}/{s['episodes']}) | {100 * low:.0f}-{100 * high:.0f} % | "
-            f"{s['mean_completion_s']:.2f} | {s['mean_idle_steps']:.1f} | {s['jump_max']:.2f} | "
+            f"({s['successes']}/{s['episodes']}) | {s.get('success_points_vs_0ms', math.nan):+.0f} | "
+            f"{100 * low:.0f}-{100 * high:.0f} % | "
+            f"{s['mean_completion_s']:.2f} / {s['median_completion_s']:.2f} | "
+            f"{s.get('completion_ratio_vs_0ms', math.nan):.2f}x | "
+            f"{s['mean_idle_steps']:.1f} | {s['jump_max']:.2f} | "
             f"{s['jump_mean']:.3f} | {s['jerk_rms']:.0f} |"
         )
     return lines
@@ -225,6 +244,7 @@ def run_study(cfg: StudyConfig, progress: bool = True) -> list[dict[str, Any]]:
                 if progress:
                     print(table([stats[-1]], cfg)[-1], flush=True)
                 model = cell.get("model", {})
+    add_ratios(stats)
     write_results(cfg, stats, model)
     return stats
 
@@ -244,7 +264,9 @@ def write_results(cfg: StudyConfig, stats: list[dict[str, Any]], model: dict[str
         f"from {cfg.seed_start}), horizon {cfg.horizon} control steps at the model's control "
         "rate. Latency: the injected value alone, fixed per request; the environment advances "
         "one control period per executed action and holds its pose while the queue is dry "
-        "(idle steps). Completion time: simulated seconds of the successful episodes. Jumps: "
+        "(idle steps). Completion time: simulated seconds of the successful episodes; vs 0 ms: "
+        "the success difference in points and the mean completion-time ratio against the same "
+        "strategy at 0 ms. Jumps (from the first motion on): "
         "L2 norm of a_t - a_{t-1} over the arm dims (holds included); jerk: RMS second "
         "difference / period².",
         "",
