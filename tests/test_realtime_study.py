@@ -45,7 +45,9 @@ def test_study_writes_and_resumes(target: str, tmp_path: Path) -> None:
     # sync at 100 ms, 12 steps of chunks of 10: holds 0-1, chunk at 2-11: 2 idle steps
     assert [r["idle_steps"] for r in cell["per_episode"]] == [2, 2]
     row = next(s for s in stats if (s["strategy"], s["latency_ms"]) == ("sync", 100))
-    assert row == cell_stats(cell) and row["episodes"] == 2 and row["mean_idle_steps"] == 2
+    recomputed = cell_stats(cell)  # the table's row is the stored rows' statistics (NaN-safe)
+    assert json.dumps({k: row[k] for k in recomputed}) == json.dumps(recomputed)
+    assert row["episodes"] == 2 and row["mean_idle_steps"] == 2
 
     md = out.with_suffix(".md").read_text()
     assert "| sync | 100 | 0 % (0/2) |" in md and "2 episodes per cell" in md
