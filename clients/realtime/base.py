@@ -136,10 +136,12 @@ def aggregator(name: str) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
 
 def hold_action(last: np.ndarray | None, action_dim: int) -> np.ndarray:
     """What the robot executes while its queue is dry. Both simulators' arms take OSC_POSE
-    *delta* actions (6 arm dims, then the gripper) whose goal is updated from the achieved
-    pose (robosuite's default goal_update_mode "achieved"), so a zero arm delta holds the
-    current pose; the gripper keeps its last command (-1 open, +1 close: a grasp keeps
-    squeezing), 0 (no change) before any."""
+    *delta* actions (6 arm dims, then the gripper): robosuite 1.5 sets the goal to the
+    achieved pose plus the delta (its default goal_update_mode "achieved"); 1.4 (LIBERO's) to
+    the current position plus the delta and keeps its orientation goal on a zero rotation. So
+    a zero arm delta holds the pose in both. The Panda gripper steps towards the sign of its
+    command (-1 open, +1 close, 0 stays), so it keeps its last command (a grasp keeps
+    squeezing), 0 before any."""
     hold = np.zeros(action_dim, dtype=np.float32)
     if last is not None:
         hold[-1] = last[-1]
