@@ -142,6 +142,48 @@ class Clock:
         return delay
 
 
+class Timeline:
+    """What the robot did on the clock: requests in flight, executed actions, holds."""
+
+    def __init__(self, strategy: Strategy, action_dim: int) -> None:
+        self.strategy, self.action_dim = strategy, action_dim
+        self.in_flight: list[_InFlight] = []
+        self.executed: list[np.ndarray] = []
+        self.last: np.ndarray | None = None  # the last motion action
+        self.first_motion: int | None = None  # the step of the first one
+        self.motion = self.idle = 0
+
+    def deliver_arrived(self, step: int) -> None:
+        for request in [r for r in self.in_flight if r.arrival <= step]:
+            self.strategy.deliver(request.chunks, self.motion - request.motion)
+            self.in_flight.remove(request)
+
+    def sent(self, chunks: list[np.ndarray], step: int, delay: int) -> None:
+        """A request of ``step`` answered with ``chunks``, usable ``delay`` steps later."""
+        if delay == 0:  # no latency: usable on the step that asked for it
+            self.strategy.deliver(chunks, 0)
+        else:
+            self.in_flight.append(_InFlight(step + delay, self.motion, chunks))
+
+    def act(self, step: int) -> np.ndarray:
+        """The action of ``step``: the strategy's, or a hold when it has none."""
+        action = self.strategy.next_action()
+        if action is None:
+            action = hold_action(self.last, self.action_dim)
+            self.idle += 1
+        else:
+            self.motion, self.last = self.motion + 1, action
+            self.first_motion = step if self.first_motion is None else self.first_motion
+        self.executed.append(action)
+        return action
+
+    def smoothness(self, period_s: float) -> dict[str, float]:
+        # From the first motion on: the holds while the first chunk is on its way and the
+        # start from rest are the same at every latency and strategy, not a chunk boundary.
+        start = self.first_motion
+        return smoothness(self.executed[start:] if start is not None else [], period_s)
+
+
 def run_realtime_episode(
     client: PolicyClient,
     sim: Simulator,
@@ -155,13 +197,8 @@ def run_realtime_episode(
     info = client.info
     period = 1.0 / float(info.control_rate_hz)
     strategy = make_strategy(rt, options.execute or int(info.chunk_length), int(info.action_dim))
-    clock = Clock(rt, period, episode.seed)
-    in_flight: list[_InFlight] = []
-    executed: list[np.ndarray] = []
-    last: np.ndarray | None = None
-    first_motion: int | None = None  # the step of the first action that was not a hold
-    motion = idle = steps = 0
-    success = False
+    clock, timeline = Clock(rt, period, episode.seed), Timeline(strategy, int(info.action_dim))
+    steps, success = 0, False
     obs = sim.reset(env, episode)
     with client.session(
         episode.instruction, steps=options.denoising_steps, seed=episode.seed
@@ -169,28 +206,15 @@ def run_realtime_episode(
         server = EpisodeServer(client, session, episode, options)
         while steps < episode.horizon and not success:
             server.observe(obs)
-            for request in [r for r in in_flight if r.arrival <= steps]:
-                strategy.deliver(request.chunks, motion - request.motion)
-                in_flight.remove(request)
-            now = Now(steps, len(in_flight), clock.expected_delay())
-            if len(in_flight) < strategy.max_in_flight and strategy.wants_request(now):
+            timeline.deliver_arrived(steps)
+            now = Now(steps, len(timeline.in_flight), clock.expected_delay())
+            if len(timeline.in_flight) < strategy.max_in_flight and strategy.wants_request(now):
                 start = time.perf_counter()
                 chunks = strategy.request(obs, now, server)
                 delay = clock.record((time.perf_counter() - start) * 1e3)
-                chunks = [c[: options.execute or len(c)] for c in chunks]
-                if delay == 0:  # no latency: usable on the step that asked for it
-                    strategy.deliver(chunks, 0)
-                else:
-                    in_flight.append(_InFlight(steps + delay, motion, chunks))
+                timeline.sent([c[: options.execute or len(c)] for c in chunks], steps, delay)
             server.finish_step()
-            action = strategy.next_action()
-            if action is None:
-                action, idle = hold_action(last, int(info.action_dim)), idle + 1
-            else:
-                motion, last = motion + 1, action
-                first_motion = steps if first_motion is None else first_motion
-            executed.append(action)
-            obs = sim.step(env, np.asarray(action, dtype=np.float64))
+            obs = sim.step(env, np.asarray(timeline.act(steps), dtype=np.float64))
             steps += 1
             success = sim.success(env)
     return {
@@ -200,12 +224,10 @@ def run_realtime_episode(
         "latencies_ms": clock.measured_ms,
         "effective_latencies_ms": clock.effective_ms,
         "time_s": steps * period,
-        "idle_steps": idle,
+        "idle_steps": timeline.idle,
         "requests": len(clock.delays),
         "mean_delay_steps": float(np.mean(clock.delays)) if clock.delays else 0.0,
-        # From the first motion on: the holds while the first chunk is on its way and the
-        # start from rest are the same at every latency and strategy, not a chunk boundary.
-        **smoothness(executed[first_motion:] if first_motion is not None else [], period),
+        **timeline.smoothness(period),
     }
 
 
