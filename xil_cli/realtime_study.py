@@ -242,6 +242,7 @@ def run_study(cfg: StudyConfig, progress: bool = True) -> list[dict[str, Any]]:
                 cell = run_cell(cfg, target, strategy, latency)
                 stats.append(cell_stats(cell))
                 if progress:
+                    add_ratios(stats)  # against the strategy's 0 ms row, once it ran
                     print(table([stats[-1]], cfg)[-1], flush=True)
                 model = cell.get("model", {})
     add_ratios(stats)
