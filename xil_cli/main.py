@@ -1,4 +1,5 @@
-"""``xil demos | train | export | serve | eval | record | info | sweep | sweep-table``."""
+"""``xil demos | train | export | serve | eval | record | info | sweep | sweep-table |
+realtime-study``."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from xil_cli.realtime import add_realtime_flags, add_study_flags, realtime_options
 
 
 def _demos(args: argparse.Namespace) -> int:
@@ -175,6 +178,7 @@ def _run_options(args: argparse.Namespace) -> dict[str, Any]:
         "denoising_steps": args.denoising_steps,
         "execute": args.execute,
         "workers": args.workers,
+        "realtime": realtime_options(args),
     }
 
 
@@ -265,6 +269,12 @@ def _sweep_table(args: argparse.Namespace) -> int:
     print(args.out.with_suffix(".md").read_text())
     print(f"xil sweep-table: {len(cells)} cells -> {args.out}.md and {args.out}.json")
     return 0
+
+
+def _realtime_study(args: argparse.Namespace) -> int:
+    from xil_cli.realtime_study import study_from_args
+
+    return study_from_args(args, _command_line(args))
 
 
 def _export(args: argparse.Namespace) -> int:
@@ -441,6 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="depth cameras of a model's point cloud (default agentview,sideview)",
     )
     add_connection_flags(p)
+    add_realtime_flags(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_eval)
 
@@ -479,6 +490,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", type=Path, required=True, help="writes OUT.md and OUT.json")
     p.set_defaults(func=_sweep_table)
+
+    p = sub.add_parser(
+        "realtime-study", help="success and completion time against latency, every strategy"
+    )
+    add_study_flags(p)
+    p.set_defaults(func=_realtime_study)
 
     p = sub.add_parser("export", help="export a checkpoint to ONNX (served without torch)")
     p.add_argument("--model", type=Path, required=True, help="checkpoint directory")
