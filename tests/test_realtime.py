@@ -21,7 +21,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-import clients.client
 from clients.client import PolicyClient
 from clients.realtime import RealtimeOptions
 from clients.realtime.async_ import AsyncStrategy
@@ -243,7 +242,6 @@ def test_every_strategy_runs_a_real_lift_episode(target: str, strategy: str) -> 
     assert "effective_latencies_ms" not in episode  # per-request lists stay in the summary
 
 
-@pytest.mark.skipif(not hasattr(clients.client, "RtcPrefix"), reason="needs the RTC server branch")
 def test_rtc_sends_the_queue_as_prefix_and_runs_a_real_episode(
     target: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -265,7 +263,8 @@ def test_rtc_sends_the_queue_as_prefix_and_runs_a_real_episode(
     assert result["length"] == 30 and calls[0][0] is None
     for prefix, actions in calls[1:]:
         assert (prefix.delay, prefix.horizon, len(prefix.actions)) == (2, 5, 5)
-        np.testing.assert_allclose(actions[:2], prefix.actions[:2], atol=0.05)
+        # hard inpainting pins the frozen rows up to float32 normalize/unnormalize
+        np.testing.assert_allclose(actions[:2], prefix.actions[:2], atol=1e-5)
     assert result["idle_steps"] == 2  # only while the first chunk is on its way
 
 

@@ -63,7 +63,7 @@ class EpisodeServer:
         self.sent = True
         # Without a prefix, the call as every non-RTC client makes it.
         step = self.session.step
-        chunk = step(obs) if prefix is None else step(obs, prefix=prefix)  # type: ignore[call-arg]
+        chunk = step(obs) if prefix is None else step(obs, prefix=prefix)
         assert chunk is not None
         return chunk.actions
 

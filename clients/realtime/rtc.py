@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from clients import client as client_module
+from clients.client import RtcPrefix
 from clients.realtime.base import Now, QueueStrategy, Server
 
 
@@ -26,7 +26,7 @@ class RtcStrategy(QueueStrategy):
         executed = self.chunk_length - len(self.queue)
         return now.in_flight == 0 and executed >= max(self.min_horizon(), now.expected_delay)
 
-    def prefix(self, now: Now, model_chunk: int) -> object | None:
+    def prefix(self, now: Now, model_chunk: int) -> RtcPrefix | None:
         """The RtcPrefix of a request now; None with an empty queue (a plain request).
         ``model_chunk``: the model's H (``chunk_length`` may be ``--execute``'s, shorter)."""
         if not self.queue:
@@ -37,7 +37,7 @@ class RtcStrategy(QueueStrategy):
         # s with H - s = n: the free tail starts where the prefix ends. The request rule makes
         # chunk_length - n >= expected delay, so d <= s <= H.
         horizon = model_chunk - n
-        return client_module.RtcPrefix(  # type: ignore[attr-defined]
+        return RtcPrefix(
             actions=actions, delay=delay, horizon=horizon, method=self.options.rtc_method
         )
 
