@@ -1,12 +1,13 @@
 """What each front door of the server costs against ``xil.v1 Predict``, measured side by side.
 
 Starts ``xil serve`` with the shipped model in a subprocess, then sends the same observation
-through every door (:data:`DOORS`) and through ``Predict``, request by request (the order
+through every door (:func:`doors`) and through ``Predict``, request by request (the order
 alternating each round), so a noisy spell of the machine hits all alike; each door's p50
 round trip is divided by Predict's. Every door is first checked to return Predict's actions
 for the same observation and seed. A door's client runs here: the Open Inference Protocol is
 driven through this project's generated stubs (``xil.inference``), as a KServe/Triton client
-sends it (raw_input_contents, batch of one). Prints one JSON line, also written to
+sends it (raw_input_contents, batch of one); openpi's websocket door through openpi's own
+client (``pip install '.[bench]'``: openpi-client). Prints one JSON line, also written to
 results/benchmarks/doors.json.
 
     python -m benchmarks.doors [--requests 300] [--warmup 20]
@@ -15,6 +16,7 @@ results/benchmarks/doors.json.
 from __future__ import annotations
 
 import argparse
+import socket
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -73,10 +75,32 @@ def oip_door(target: str, model: str, frame: Mapping[str, np.ndarray]) -> Call:
     return call
 
 
+def openpi_door(port: int, target: str, model: str, frame: Mapping[str, np.ndarray]) -> Call:
+    """openpi's own client (the ``bench`` extra: openpi-client), as openpi's examples use it;
+    the door accepts the model's own observation keys beside the mapped openpi names."""
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    host = target.rsplit(":", 1)[0]
+    policy = WebsocketClientPolicy(host, port)  # connects, reads the metadata frame
+    return lambda seed: np.asarray(policy.infer({**frame, "seed": seed})["actions"])
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def doors() -> list[Door]:
+    """The candidates; openpi's door gets a free port of its own for this run."""
+    port = free_port()
+    return [
+        Door("oip", oip_door),
+        Door("openpi", partial(openpi_door, port), ("--openpi-port", str(port))),
+    ]
+
+
 BASELINE = Door("predict", predict_door)
-# The candidates. openpi's websocket door joins once it is on main (its client is the
-# `bench` extra's openpi-client): Door("openpi", ..., server_args=("--openpi-port", ...)).
-DOORS: list[Door] = [Door("oip", oip_door)]
 
 
 def measure(
@@ -119,16 +143,17 @@ def main() -> None:
     model_dir = default_model_dir()
     engine = load_engine(model_dir, threads=1)
     frame = {k: v[0] for k, v in example_observations(engine.meta, engine.normalizer, 1).items()}
-    server_args = [arg for door in DOORS for arg in door.server_args]
+    candidates = doors()
+    server_args = [arg for door in candidates for arg in door.server_args]
     proc, target = start_server(["--model", str(model_dir), "--threads", "1", *server_args])
     try:
         with PolicyClient(target) as client:
             client.wait_ready()
             model = client.info.model
-        result = {"model": model} | measure(target, model, frame, DOORS, args.requests, args.warmup)
+        measured = measure(target, model, frame, candidates, args.requests, args.warmup)
+        result = {"model": model} | measured
     finally:
         stop_server(proc)
-    result["doors_left_out"] = "openpi: its door (xil serve --openpi-port) is not on main yet"
     write_result("doors", result)
 
 

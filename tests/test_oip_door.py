@@ -514,7 +514,8 @@ def test_doors_benchmark_interleaves_each_door_with_predict(
         return doors.Door(door.name, connect)
 
     monkeypatch.setattr(doors, "BASELINE", logged(doors.BASELINE))
-    result = doors.measure(server, "tiny", window(seed=4), [logged(d) for d in doors.DOORS], 3, 1)
+    oip = [logged(d) for d in doors.doors() if d.name == "oip"]  # this server has no openpi door
+    result = doors.measure(server, "tiny", window(seed=4), oip, 3, 1)
     # Predict's actions, then the door's for the same seed (equal), then the rounds: the
     # warm-up's and 3 measured, who goes first alternating.
     assert result["oip_max_abs_diff_vs_predict"] == 0.0
