@@ -73,6 +73,7 @@ bench: install
 	$(PY) -m benchmarks.render
 	$(PY) -m benchmarks.doors
 	$(PY) -m benchmarks.rtc
+	$(PY) -m benchmarks.peers
 
 clean:
 	rm -rf $(VENV) $(LIBERO_VENV) $(PEERS_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

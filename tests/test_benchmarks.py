@@ -59,3 +59,28 @@ def test_write_result_records_machine_date_and_commit(tmp_path: Path) -> None:
     assert path == tmp_path / "example.json" and record["x_ratio"] == 1.5
     assert record["benchmark"] == "example" and len(record["commit"].split("-")[0]) == 40
     assert {"host", "cpu_count"} <= set(record["machine"]) and record["date"].startswith("20")
+
+
+def test_peers_alternate_and_compare_with_the_peer() -> None:
+    """benchmarks.peers: every candidate's actions are compared with the peer's for seed 0,
+    then the calls alternate round by round, who goes first flipping."""
+    from benchmarks import peers
+
+    log: list[str] = []
+
+    def call(name: str, offset: float) -> peers.Call:
+        def answer(seed: int) -> np.ndarray:
+            log.append(name)
+            return np.full((2, 3), seed + offset)
+
+        return answer
+
+    calls = {"openpi": call("openpi", 0.0), "xil": call("xil", 0.5)}
+    result = peers.measure(calls, requests=2, warmup=1)
+    assert result["xil_max_abs_diff_vs_openpi"] == 0.5
+    # the comparison, then warm-up and 2 measured rounds, alternating
+    assert log == ["openpi", "xil", "openpi", "xil", "xil", "openpi", "openpi", "xil"]
+    assert result["xil_over_openpi_p50_ratio"] == round(
+        float(result["xil_p50_ms"]) / float(result["openpi_p50_ms"]),  # type: ignore[arg-type]
+        3,
+    )

@@ -1,0 +1,133 @@
+"""``xil serve`` against a peer: the same engine behind openpi's own websocket server.
+
+openpi's ``WebsocketPolicyServer`` (package ``openpi-server``, the ``bench`` extra) wraps the
+shipped model's engine in-process: each message runs ``PolicyEngine.predict`` on one row,
+with no validation and no batching. ``xil serve`` serves the same checkpoint with the same
+thread count. One client, batch 1, the same observation and seed; the requests alternate one
+by one (the order flipping each round), so a noisy spell of the machine hits all alike:
+
+- ``openpi``: openpi-client -> openpi's server (the peer);
+- ``xil_predict``: this project's client -> ``xil.v1 Predict``;
+- ``xil_openpi_door``: openpi-client -> ``xil serve --openpi-port`` (what openpi users get).
+
+Each server runs in its own process. Prints one JSON line, also written to
+results/benchmarks/peers.json (ratios: xil p50 / openpi p50).
+
+    python -m benchmarks.peers [--requests 300] [--warmup 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Callable
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import percentiles, start_server, stop_server, time_round, write_result
+from benchmarks.doors import free_port, openpi_door, predict_door
+from clients.client import PolicyClient
+from xil_server.runtime.engine import example_observations, load_engine
+from xil_server.serving.server import default_model_dir
+
+Call = Callable[[int], np.ndarray]
+
+
+def serve_openpi(model_dir: Path, port: int) -> None:
+    """openpi's server around the engine (run in a subprocess: ``--serve-openpi PORT``)."""
+    from openpi_server.websocket_policy_server import WebsocketPolicyServer
+
+    engine = load_engine(model_dir, threads=1)
+    names = [o.name for o in engine.spec.observations]
+
+    class EnginePolicy:  # openpi_client.base_policy.BasePolicy's one method
+        def infer(self, obs: dict) -> dict:
+            window = {k: np.asarray(obs[k])[None, None] for k in names}  # (1, 1, *frame)
+            rng = np.random.default_rng(int(obs["seed"]))
+            return {"actions": engine.predict(window, None, [rng]).actions[0]}
+
+        def reset(self) -> None:
+            pass
+
+    WebsocketPolicyServer(EnginePolicy(), host="127.0.0.1", port=port).serve_forever()
+
+
+def start_openpi(model_dir: Path) -> tuple[subprocess.Popen[bytes], int]:
+    port = free_port()
+    command = [sys.executable, "-m", "benchmarks.peers", "--serve-openpi", str(port)]
+    proc = subprocess.Popen([*command, "--model", str(model_dir)])
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:  # ready once its /healthz answers
+        try:
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1)
+            return proc, port
+        except OSError:
+            if proc.poll() is not None:
+                raise RuntimeError("openpi's server exited") from None
+            time.sleep(0.5)
+    proc.kill()
+    raise RuntimeError("openpi's server did not start within 120 s")
+
+
+def measure(calls: dict[str, Call], requests: int, warmup: int) -> dict[str, object]:
+    reference = calls["openpi"](0)
+    result: dict[str, object] = {"requests": requests, "warmup": warmup}
+    for name, call in calls.items():
+        if name != "openpi":
+            result[f"{name}_max_abs_diff_vs_openpi"] = float(np.abs(call(0) - reference).max())
+    times: dict[str, list[float]] = {}
+    names = list(calls)
+    for i in range(warmup + requests):
+        order = names if i % 2 == 0 else names[::-1]
+        time_round({n: partial(calls[n], i) for n in order}, times if i >= warmup else {})
+    base = percentiles(times["openpi"])["p50"]
+    for name in names:
+        p = percentiles(times[name])
+        result[f"{name}_p50_ms"], result[f"{name}_p99_ms"] = p["p50"], p["p99"]
+        if name != "openpi":
+            result[f"{name}_over_openpi_p50_ratio"] = round(p["p50"] / base, 3)
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--requests", type=int, default=300)
+    parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--model", type=Path, default=None)
+    parser.add_argument("--serve-openpi", type=int, default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    model_dir = args.model or default_model_dir()
+    if args.serve_openpi is not None:
+        serve_openpi(model_dir, args.serve_openpi)
+        return
+
+    engine = load_engine(model_dir, threads=1)
+    frame = {k: v[0, 0] for k, v in example_observations(engine.meta, engine.normalizer, 1).items()}
+    door_port = free_port()
+    xil, target = start_server(
+        ["--model", str(model_dir), "--threads", "1", "--openpi-port", str(door_port)]
+    )
+    peer, peer_port = start_openpi(model_dir)
+    try:
+        with PolicyClient(target) as client:
+            client.wait_ready()
+            model = client.info.model
+        calls = {
+            "openpi": openpi_door(peer_port, target, model, frame),
+            "xil_predict": predict_door(target, model, frame),
+            "xil_openpi_door": openpi_door(door_port, target, model, frame),
+        }
+        result = {"model": model} | measure(calls, args.requests, args.warmup)
+    finally:
+        stop_server(xil)
+        stop_server(peer)
+    write_result("peers", result)
+
+
+if __name__ == "__main__":
+    main()
