@@ -1,4 +1,4 @@
-"""``xil demos | train | export | serve | eval | record | info | sweep | sweep-table``."""
+"""``xil demos | train | export | serve | eval | replay | record | info | sweep | sweep-table``."""
 
 from __future__ import annotations
 
@@ -174,6 +174,7 @@ def _run_options(args: argparse.Namespace) -> dict[str, Any]:
         "denoising_steps": args.denoising_steps,
         "execute": args.execute,
         "workers": args.workers,
+        "record": str(args.record) if args.record else None,
     }
 
 
@@ -220,6 +221,12 @@ def _eval_suite(args: argparse.Namespace) -> int:
     report = evaluate_suite(cfg, progress=not args.quiet)
     _finish_report(args, report, print_suite_summary)
     return 0
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from xil_cli.replay import run
+
+    return run(args, _connection(args))
 
 
 def _record(args: argparse.Namespace) -> int:
@@ -436,9 +443,33 @@ def build_parser() -> argparse.ArgumentParser:
         default="",
         help="depth cameras of a model's point cloud (default agentview,sideview)",
     )
+    p.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write one msgpack recording per episode here (docs/recordings.md)",
+    )
     add_connection_flags(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_eval)
+
+    p = sub.add_parser(
+        "replay", help="check, replay against a server, or render an `xil eval --record` file"
+    )
+    p.add_argument("file", type=Path, help="a recording (.xilrec)")
+    p.add_argument("--server", help="resend its frames to HOST:PORT and compare the chunks")
+    p.add_argument(
+        "--model-name", default=None, help="--server: model to ask for (default: recorded)"
+    )
+    p.add_argument(
+        "--atol", type=float, default=0.0, help="--server: allowed max abs difference (default 0)"
+    )
+    p.add_argument("--video", type=Path, help="write its camera frames to this video (e.g. .mp4)")
+    p.add_argument("--fps", type=float, default=None, help="--video: default the control rate")
+    p.add_argument("--info", action="store_true", help="print the header and what the frames hold")
+    add_connection_flags(p)
+    p.set_defaults(func=_replay)
 
     p = sub.add_parser("record", help="merge an `xil eval --report` file into a model's config")
     p.add_argument("--model", type=Path, required=True, help="model directory")

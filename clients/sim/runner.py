@@ -24,6 +24,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from clients import recording
 from clients.client import PolicyClient
 
 
@@ -43,6 +44,7 @@ class RunOptions:
     tls_ca: str | None = None
     tls_cert: str | None = None
     tls_key: str | None = None
+    record: str | None = None  # a directory: one recording per episode (clients.recording)
 
     def client(self) -> PolicyClient:
         """A client for the evaluated model on the configured server."""
@@ -120,9 +122,13 @@ def run_episode(
     obs = sim.reset(env, episode)
     latencies: list[float] = []
     steps, success = 0, False
-    with client.session(
-        episode.instruction, steps=options.denoising_steps, seed=episode.seed
-    ) as session:
+    with (
+        client.session(
+            episode.instruction, steps=options.denoising_steps, seed=episode.seed
+        ) as session,
+        recording.open_episode(options, client.info, episode) as recorder,
+    ):
+        session, sim = recorder.attach(session, sim)  # unchanged without options.record
         while steps < episode.horizon and not success:
             start = time.perf_counter()
             chunk = session.step(obs)
@@ -139,6 +145,7 @@ def run_episode(
                     break
                 if send_every_frame and i < len(actions) - 1:  # the last one asks for a chunk
                     session.step(obs, predict=False)
+        recorder.finish(success, steps)
     return {**episode.label(), "success": success, "length": steps, "latencies_ms": latencies}
 
 
@@ -191,6 +198,7 @@ def run_episodes(
 ) -> list[dict[str, Any]]:
     """Every episode, in ``options.workers`` processes (each with its own environment, client
     and streams) or in this one with ``client``; results in the order of ``episodes``."""
+    recording.check_directory(options, episodes)
     results: list[dict[str, Any] | None] = [None] * len(episodes)
     finished: list[dict[str, Any]] = []
 

@@ -1,0 +1,351 @@
+"""Episode recordings (``xil eval --record DIR``): one msgpack stream per episode.
+
+A recording is a file of concatenated msgpack messages (arrays in openpi's tagged-map layout,
+``xil.msgpack_arrays``; never pickle): one header, one message per frame sent to the server,
+then a footer. Each message is written and flushed as soon as it is complete, so a crash loses
+at most the frame being written. The fields are specified in docs/recordings.md; ``read``
+checks every one of them and names the frame of anything wrong.
+
+A frame is written when the next frame is sent (or the episode ends), because it holds the
+actions executed after it. The recorder attaches to the episode loop
+(``clients.sim.runner.run_episode``) by wrapping its session, which records what is sent and
+returned, and its simulator, which records what is executed; the loop itself is unchanged.
+"""
+
+from __future__ import annotations
+
+import datetime
+import time
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from google.protobuf.json_format import MessageToDict
+
+from xil import msgpack_arrays, tensors
+
+FORMAT = "xil-episode-recording"
+VERSION = 1
+SUFFIX = ".xilrec"
+
+
+class RecordingError(ValueError):
+    """A file that is not a readable recording; the message names the frame."""
+
+
+def episode_name(options: Any, episode: Any) -> str:
+    """The file name of ``episode``'s recording: ``<task>-seed<seed>.xilrec`` for robosuite
+    (``Lift-seed100000.xilrec``), ``<suite>-task<i>-init<j>.xilrec`` for LIBERO
+    (``libero_object-task3-init7.xilrec``). ``options``: an EvalConfig or a SuiteConfig."""
+    if episode.init_state is not None:
+        return f"{options.suite}-task{episode.task}-init{episode.init_state}{SUFFIX}"
+    return f"{options.task}-seed{episode.seed}{SUFFIX}"
+
+
+def check_directory(options: Any, episodes: Any) -> None:
+    """Create ``options.record`` and refuse to overwrite a recording already in it, before
+    any episode runs (a worker finding one would fail mid-evaluation)."""
+    if not options.record:
+        return
+    folder = Path(options.record)
+    folder.mkdir(parents=True, exist_ok=True)
+    taken = [n for n in (episode_name(options, e) for e in episodes) if (folder / n).exists()]
+    if taken:
+        raise ValueError(
+            f"--record {folder}: {len(taken)} recordings exist already (e.g. {taken[0]}); "
+            "choose an empty directory"
+        )
+
+
+def header(options: Any, info: Any, episode: Any) -> dict[str, Any]:
+    """The header message: what replaying the episode needs (``session``: the Reset the
+    session sent) and what identifies it. ``info``: the PolicyInfo the server returned."""
+    return {
+        "kind": "header",
+        "format": FORMAT,
+        "version": VERSION,
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "model": model_info(info),
+        "session": {
+            "model": options.model,
+            "instruction": episode.instruction,
+            "denoising_steps": options.denoising_steps,
+            "seed": episode.seed,
+        },
+        "episode": {**episode.label(), "horizon": episode.horizon},
+        "options": options.to_report(),
+    }
+
+
+def model_info(info: Any) -> dict[str, Any]:
+    """A PolicyInfo as a plain dict: every field (zeros and empty shapes too), shapes as
+    integers (protobuf's JSON mapping spells int64 as strings)."""
+    out = MessageToDict(
+        info, preserving_proto_field_name=True, always_print_fields_with_no_presence=True
+    )
+    for spec in out["observations"]:
+        spec["shape"] = [int(d) for d in spec["shape"]]
+    return out
+
+
+class Recorder:
+    """Writes one episode's recording, message by message."""
+
+    def __init__(self, file: IO[bytes], action_dim: int) -> None:
+        self.file = file
+        self.action_dim = action_dim
+        self.frames = 0
+        self._pending: dict[str, Any] | None = None  # the last frame, until its actions end
+        self._executed: list[np.ndarray] = []
+
+    def write(self, message: dict[str, Any]) -> None:
+        self.file.write(msgpack_arrays.packb(message))
+        self.file.flush()  # in the OS's hands: a crash of this process loses nothing written
+
+    def frame(
+        self, sent: dict[str, np.ndarray], predict: bool, chunk: Any, round_trip_ms: float
+    ) -> None:
+        """A frame was sent (``sent``: the arrays as sent, after ``prepare``) and answered
+        (``chunk``: a clients.client.Chunk, or None for ``predict=False``)."""
+        self._flush_frame()
+        self._pending = {
+            "kind": "frame",
+            "index": self.frames,
+            "predict": predict,
+            "observations": sent,
+            "chunk": None if chunk is None else np.asarray(chunk.actions),
+            "denoising_steps": None if chunk is None else chunk.denoising_steps,
+            "inference_ms": None if chunk is None else chunk.inference_ms,
+            "round_trip_ms": round_trip_ms,
+        }
+        self.frames += 1
+
+    def executed(self, action: np.ndarray) -> None:
+        self._executed.append(np.asarray(action))
+
+    def _flush_frame(self) -> None:
+        if self._pending is None:
+            return
+        executed = np.stack(self._executed) if self._executed else np.zeros((0, self.action_dim))
+        self.write({**self._pending, "executed": executed})
+        self._pending, self._executed = None, []
+
+    def finish(self, success: bool, length: int) -> None:
+        self._flush_frame()
+        self.write({"kind": "footer", "success": success, "length": length, "frames": self.frames})
+
+    def attach(self, session: Any, sim: Any) -> tuple[Any, Any]:
+        """The episode loop's session and simulator, recording what passes through them."""
+        return _RecordingSession(self, session), _RecordingSim(self, sim)
+
+
+class _NoRecorder:
+    """Without ``--record``: the loop's session and simulator, untouched."""
+
+    def attach(self, session: Any, sim: Any) -> tuple[Any, Any]:
+        return session, sim
+
+    def finish(self, success: bool, length: int) -> None:
+        pass
+
+
+class _RecordingSession:
+    def __init__(self, recorder: Recorder, session: Any) -> None:
+        self.recorder, self.session = recorder, session
+
+    def step(self, frame: Mapping[str, np.ndarray], predict: bool = True) -> Any:
+        # What Session.step sends: the declared keys in their dtypes (decoded back from the
+        # very tensors prepare builds, so the recording cannot drift from the wire).
+        prepared = self.session.client.prepare(frame)
+        sent = {k: tensors.decode(t, k) for k, t in prepared.items()}
+        start = time.perf_counter()
+        chunk = self.session.step(sent, predict=predict)
+        self.recorder.frame(sent, predict, chunk, (time.perf_counter() - start) * 1e3)
+        return chunk
+
+
+class _RecordingSim:
+    def __init__(self, recorder: Recorder, sim: Any) -> None:
+        self.recorder, self.sim = recorder, sim
+
+    def step(self, env: Any, action: np.ndarray) -> dict[str, np.ndarray]:
+        self.recorder.executed(action)
+        return dict(self.sim.step(env, action))
+
+    def __getattr__(self, name: str) -> Any:  # the rest of the Simulator, unrecorded
+        return getattr(self.sim, name)
+
+
+@contextmanager
+def open_episode(options: Any, info: Any, episode: Any) -> Iterator[Recorder | _NoRecorder]:
+    """The recorder of one episode: writes ``options.record``/``episode_name`` when the
+    evaluation records (``options.record`` set), else records nothing. An episode that raises
+    leaves its recording without a footer (``read`` reports it as incomplete)."""
+    if not options.record:
+        yield _NoRecorder()
+        return
+    path = Path(options.record) / episode_name(options, episode)
+    with path.open("xb") as file:  # "x": never overwrite (check_directory said why first)
+        recorder = Recorder(file, int(info.action_dim))
+        recorder.write(header(options, info, episode))
+        yield recorder
+
+
+# --- reading ------------------------------------------------------------------------------
+
+HEADER_FIELDS = {"format": str, "version": int, "model": dict, "session": dict, "episode": dict}
+SESSION_FIELDS = {"model": str, "instruction": str, "seed": int}
+
+
+@dataclass(frozen=True)
+class Frame:
+    index: int
+    predict: bool
+    observations: dict[str, np.ndarray]  # key -> *frame (as sent)
+    chunk: np.ndarray | None  # (chunk_length, action_dim) float32; None when predict is False
+    executed: np.ndarray  # (n, action_dim): the actions executed after this frame
+    round_trip_ms: float
+    inference_ms: float | None
+
+
+@dataclass(frozen=True)
+class Recording:
+    header: dict[str, Any]
+    frames: list[Frame]
+    footer: dict[str, Any] | None  # None: the episode did not finish (the writer crashed)
+
+
+def read(path: Path) -> Recording:
+    """Read and check a whole recording; anything wrong raises RecordingError naming the
+    file and the frame."""
+    messages = _messages(path)
+    try:
+        head = _header(next(messages, None))
+        frames: list[Frame] = []
+        footer = None
+        for message in messages:
+            if footer is not None:
+                raise RecordingError(
+                    f"a message follows the footer (after frame {len(frames) - 1})"
+                )
+            if isinstance(message, dict) and message.get("kind") == "footer":
+                footer = _footer(message, len(frames))
+            else:
+                frames.append(_frame(message, len(frames)))
+    except RecordingError as err:
+        raise RecordingError(f"{path}: {err}") from None
+    return Recording(head, frames, footer)
+
+
+def _messages(path: Path) -> Iterator[Any]:
+    """The file's messages; a message that does not decode or is cut short raises
+    RecordingError naming its place (message 0 is the header, message i the frame i - 1)."""
+    with Path(path).open("rb") as stream:
+        count = 0
+        try:
+            for message in msgpack_arrays.unpack_stream(stream):
+                yield message
+                count += 1
+        except tensors.TensorError as err:
+            raise RecordingError(_bad_message(count, err)) from None
+        if count == 0:
+            raise RecordingError("the file is empty, a recording header expected")
+
+
+def _bad_message(count: int, err: Exception) -> str:
+    """Where a bad message sits, given the ``count`` whole messages before it: a message cut
+    short cannot say what it was, so after the last whole frame it is that frame's successor
+    or the footer."""
+    if count == 0:
+        return f"the header is unreadable ({err})"
+    whole = f"frames 0-{count - 2} are whole" if count > 1 else "no frame is whole"
+    return f"frame {count - 1} (or the footer) is unreadable or cut short ({err}); {whole}"
+
+
+def _header(message: Any) -> dict[str, Any]:
+    if not isinstance(message, dict) or message.get("kind") != "header":
+        raise RecordingError("the first message is not a recording header")
+    if message.get("format") != FORMAT:
+        raise RecordingError(f"format {message.get('format')!r}, {FORMAT!r} expected")
+    if message.get("version") != VERSION:
+        raise RecordingError(
+            f"format version {message.get('version')!r}; this reader reads version {VERSION}"
+        )
+    _fields(message, HEADER_FIELDS, "header")
+    _fields(message["session"], SESSION_FIELDS, "header session")
+    steps = message["session"].get("denoising_steps")
+    if steps is not None and not _is(steps, int):
+        raise RecordingError(f"header session denoising_steps is {steps!r}, an int or nil expected")
+    return message
+
+
+def _fields(message: dict[str, Any], fields: dict[str, type], where: str) -> None:
+    for name, kind in fields.items():
+        if name not in message:
+            raise RecordingError(f"{where}: field {name!r} is missing")
+        if not _is(message[name], kind):
+            raise RecordingError(
+                f"{where}: field {name!r} is {type(message[name]).__name__}, {kind.__name__} "
+                "expected"
+            )
+
+
+def _is(value: Any, kind: type) -> bool:
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    return isinstance(value, kind)
+
+
+def _frame(message: Any, index: int) -> Frame:
+    where = f"frame {index}"
+    if not isinstance(message, dict) or message.get("kind") != "frame":
+        raise RecordingError(f"{where}: not a frame message")
+    if message.get("index") != index:
+        raise RecordingError(f"{where}: it says it is frame {message.get('index')!r}")
+    _fields(message, {"predict": bool, "observations": dict, "round_trip_ms": float}, where)
+    observations = message["observations"]
+    for key, value in observations.items():
+        if not isinstance(key, str) or not isinstance(value, np.ndarray):
+            raise RecordingError(f"{where}: observation {key!r} is not an array")
+    chunk = message.get("chunk")
+    if message["predict"] != (chunk is not None):
+        raise RecordingError(
+            f"{where}: predict is {message['predict']} but the frame "
+            f"{'has no' if message['predict'] else 'has a'} chunk"
+        )
+    if chunk is not None:
+        chunk = _matrix(chunk, f"{where}: chunk")
+    executed = _matrix(message.get("executed"), f"{where}: executed")
+    inference = message.get("inference_ms")
+    if inference is not None and not _is(inference, float):
+        raise RecordingError(f"{where}: inference_ms is {inference!r}, a number expected")
+    return Frame(
+        index=index,
+        predict=message["predict"],
+        observations=observations,
+        chunk=chunk,
+        executed=executed,
+        round_trip_ms=float(message["round_trip_ms"]),
+        inference_ms=None if inference is None else float(inference),
+    )
+
+
+def _matrix(value: Any, where: str) -> np.ndarray:
+    if not isinstance(value, np.ndarray) or value.ndim != 2 or value.dtype.kind != "f":
+        shape = getattr(value, "shape", "")
+        raise RecordingError(
+            f"{where} is {type(value).__name__} {shape}, a 2-d float array expected"
+        )
+    return value
+
+
+def _footer(message: dict[str, Any], frames: int) -> dict[str, Any]:
+    _fields(message, {"success": bool, "length": int, "frames": int}, "footer")
+    if message["frames"] != frames:
+        raise RecordingError(f"the footer counts {message['frames']} frames, the file has {frames}")
+    return message
