@@ -261,7 +261,9 @@ def _bad_message(count: int, err: Exception) -> str:
     or the footer."""
     if count == 0:
         return f"the header is unreadable ({err})"
-    whole = f"frames 0-{count - 2} are whole" if count > 1 else "no frame is whole"
+    whole = {1: "no frame is whole", 2: "frame 0 is whole"}.get(
+        count, f"frames 0-{count - 2} are whole"
+    )
     return f"frame {count - 1} (or the footer) is unreadable or cut short ({err}); {whole}"
 
 

@@ -363,6 +363,35 @@ def test_files_that_are_not_recordings_are_refused(
     assert "the first message is not a recording header" in _refusal(bad, capsys)
 
 
+def test_a_libero_episode_is_recorded_in_the_libero_venv(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``xil eval --suite --record`` runs in .venv-libero (robosuite 1.4.0): its recording is
+    named by suite, task and init state, holds the task's instruction, and replays."""
+    if _GL_REASON is not None:
+        pytest.skip(_GL_REASON)
+    from tests import test_libero  # skips this test where .venv-libero is not built
+
+    models = test_libero._models(tmp_path / "models")
+    server = PolicyServer({"lang": load_engine(models / "libero-lang")}, ServerConfig(port=0))
+    target = server.start().target
+    try:
+        done = test_libero._xil_eval(
+            "--suite", "libero_object", "--tasks", "0", "--init-states", "3",
+            "--horizon", "3", "--server", target, "--record", str(tmp_path / "rec"), "--quiet",
+        )  # fmt: skip
+        assert done.returncode == 0, done.stdout + done.stderr
+        path = tmp_path / "rec" / "libero_object-task0-init3.xilrec"
+        rec = recording.read(path)
+        assert rec.header["session"]["instruction"] == test_libero.INSTRUCTION
+        assert rec.header["episode"] == {"seed": 3, "task": "0", "init_state": 3, "horizon": 3}
+        assert [f.predict for f in rec.frames] == [True, False, False]  # history 2
+        assert main(["replay", str(path), "--server", target]) == 0
+        assert "identical: all 1 chunks" in capsys.readouterr().out
+    finally:
+        server.stop()
+
+
 # --- video --------------------------------------------------------------------------------
 
 
