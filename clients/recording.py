@@ -36,13 +36,21 @@ class RecordingError(ValueError):
     """A file that is not a readable recording; the message names the frame."""
 
 
+def task_name(options: Any, episode: Any) -> str:
+    """``Lift`` for robosuite, ``<suite>-task<i>`` for LIBERO (``libero_object-task3``).
+    ``options``: an EvalConfig or a SuiteConfig."""
+    if episode.init_state is not None:
+        return f"{options.suite}-task{episode.task}"
+    return str(options.task)
+
+
 def episode_name(options: Any, episode: Any) -> str:
     """The file name of ``episode``'s recording: ``<task>-seed<seed>.xilrec`` for robosuite
     (``Lift-seed100000.xilrec``), ``<suite>-task<i>-init<j>.xilrec`` for LIBERO
-    (``libero_object-task3-init7.xilrec``). ``options``: an EvalConfig or a SuiteConfig."""
+    (``libero_object-task3-init7.xilrec``)."""
     if episode.init_state is not None:
-        return f"{options.suite}-task{episode.task}-init{episode.init_state}{SUFFIX}"
-    return f"{options.task}-seed{episode.seed}{SUFFIX}"
+        return f"{task_name(options, episode)}-init{episode.init_state}{SUFFIX}"
+    return f"{task_name(options, episode)}-seed{episode.seed}{SUFFIX}"
 
 
 def check_directory(options: Any, episodes: Any) -> None:
@@ -69,6 +77,7 @@ def header(options: Any, info: Any, episode: Any) -> dict[str, Any]:
         "version": VERSION,
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "model": model_info(info),
+        "task": task_name(options, episode),
         "session": {
             "model": options.model,
             "instruction": episode.instruction,
@@ -196,7 +205,14 @@ def open_episode(options: Any, info: Any, episode: Any) -> Iterator[Recorder | _
 
 # --- reading ------------------------------------------------------------------------------
 
-HEADER_FIELDS = {"format": str, "version": int, "model": dict, "session": dict, "episode": dict}
+HEADER_FIELDS = {
+    "format": str,
+    "version": int,
+    "model": dict,
+    "task": str,
+    "session": dict,
+    "episode": dict,
+}
 SESSION_FIELDS = {"model": str, "instruction": str, "seed": int}
 
 
@@ -224,6 +240,7 @@ def read(path: Path) -> Recording:
     messages = _messages(path)
     try:
         head = _header(next(messages, None))
+        specs = _specs(head["model"])
         frames: list[Frame] = []
         footer = None
         for message in messages:
@@ -234,7 +251,7 @@ def read(path: Path) -> Recording:
             if isinstance(message, dict) and message.get("kind") == "footer":
                 footer = _footer(message, len(frames))
             else:
-                frames.append(_frame(message, len(frames)))
+                frames.append(_frame(message, len(frames), specs))
     except RecordingError as err:
         raise RecordingError(f"{path}: {err}") from None
     return Recording(head, frames, footer)
@@ -284,6 +301,45 @@ def _header(message: Any) -> dict[str, Any]:
     return message
 
 
+def _specs(model: dict[str, Any]) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """The header model's observations: name -> (dtype name, frame shape)."""
+    specs = model.get("observations")
+    if not isinstance(specs, list) or not all(isinstance(o, dict) for o in specs):
+        raise RecordingError("header: model observations is not a list of {name, dtype, shape}")
+    out = {}
+    for spec in specs:
+        _fields(spec, {"name": str, "dtype": str, "shape": list}, "header model observation")
+        out[spec["name"]] = (spec["dtype"], tuple(spec["shape"]))
+    return out
+
+
+def _observations(
+    observations: Any, specs: dict[str, tuple[str, tuple[int, ...]]], where: str
+) -> dict[str, np.ndarray]:
+    """The frame's observations, which must be the header model's keys, dtypes and shapes."""
+    if not isinstance(observations, dict):
+        raise RecordingError(
+            f"{where}: observations is {type(observations).__name__}, a map expected"
+        )
+    if set(observations) != set(specs):
+        raise RecordingError(
+            f"{where}: observations {sorted(map(str, observations))}, the model declares "
+            f"{sorted(specs)}"
+        )
+    for key, (dtype, shape) in specs.items():
+        value = observations[key]
+        if not isinstance(value, np.ndarray) or (value.dtype.name, value.shape) != (dtype, shape):
+            got = (
+                f"{value.dtype.name} {value.shape}"
+                if isinstance(value, np.ndarray)
+                else repr(value)
+            )
+            raise RecordingError(
+                f"{where}: observation {key!r} is {got}, the model declares {dtype} {shape}"
+            )
+    return observations
+
+
 def _fields(message: dict[str, Any], fields: dict[str, type], where: str) -> None:
     for name, kind in fields.items():
         if name not in message:
@@ -303,17 +359,14 @@ def _is(value: Any, kind: type) -> bool:
     return isinstance(value, kind)
 
 
-def _frame(message: Any, index: int) -> Frame:
+def _frame(message: Any, index: int, specs: dict[str, tuple[str, tuple[int, ...]]]) -> Frame:
     where = f"frame {index}"
     if not isinstance(message, dict) or message.get("kind") != "frame":
         raise RecordingError(f"{where}: not a frame message")
     if message.get("index") != index:
         raise RecordingError(f"{where}: it says it is frame {message.get('index')!r}")
-    _fields(message, {"predict": bool, "observations": dict, "round_trip_ms": float}, where)
-    observations = message["observations"]
-    for key, value in observations.items():
-        if not isinstance(key, str) or not isinstance(value, np.ndarray):
-            raise RecordingError(f"{where}: observation {key!r} is not an array")
+    _fields(message, {"predict": bool, "round_trip_ms": float}, where)
+    observations = _observations(message.get("observations"), specs, where)
     chunk = message.get("chunk")
     if message["predict"] != (chunk is not None):
         raise RecordingError(

@@ -148,6 +148,7 @@ def test_workers_record_what_was_sent_returned_and_executed(
                 "seed": episode["seed"],
             }
             assert head["model"] == recording.model_info(info)
+            assert head["task"] == "Lift"
             assert head["options"]["horizon"] == HORIZON and head["options"]["workers"] == 2
             assert rec.footer == {
                 "kind": "footer",
@@ -323,7 +324,10 @@ def _edit(path: Path, index: int, fields: dict[str, Any]) -> list[Any]:
         (2, {"index": 5}, "frame 1: it says it is frame 5"),
         (2, {"chunk": None}, "frame 1: predict is True but the frame has no chunk"),
         (2, {"executed": np.zeros(3)}, "frame 1: executed is ndarray (3,), a 2-d float"),
-        (2, {"observations": [1, 2]}, "frame 1: field 'observations' is list, dict expected"),
+        (2, {"observations": [1, 2]}, "frame 1: observations is list, a map expected"),
+        (2, {"observations": {}}, "frame 1: observations [], the model declares ['cube_pos',"),
+        (0, {"task": None}, "header: field 'task' is missing"),
+        (0, {"model": {"observations": "x"}}, "header: model observations is not a list"),
         (-1, {"frames": 99}, "the footer counts 99 frames, the file has"),
     ],
 )
@@ -338,6 +342,17 @@ def test_malformed_recordings_are_refused_naming_what_is_wrong(
     source = recorded[0] / f"Lift-seed{SEED}.xilrec"
     bad = _write(tmp_path / "bad.xilrec", _edit(source, index, fields))
     assert error in _refusal(bad, capsys)
+
+
+def test_a_frame_unlike_the_models_observations_is_refused(
+    recorded: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    messages = _messages(recorded[0] / f"Lift-seed{SEED}.xilrec")
+    observations = messages[3]["observations"]
+    observations["cube_pos"] = observations["cube_pos"].astype(np.float64)
+    bad = _write(tmp_path / "bad.xilrec", messages)
+    err = _refusal(bad, capsys)
+    assert "frame 2: observation 'cube_pos' is float64 (3,), the model declares float32 (3,)" in err
 
 
 def test_files_that_are_not_recordings_are_refused(
@@ -384,6 +399,7 @@ def test_a_libero_episode_is_recorded_in_the_libero_venv(
         path = tmp_path / "rec" / "libero_object-task0-init3.xilrec"
         rec = recording.read(path)
         assert rec.header["session"]["instruction"] == test_libero.INSTRUCTION
+        assert rec.header["task"] == "libero_object-task0"
         assert rec.header["episode"] == {"seed": 3, "task": "0", "init_state": 3, "horizon": 3}
         assert [f.predict for f in rec.frames] == [True, False, False]  # history 2
         assert main(["replay", str(path), "--server", target]) == 0

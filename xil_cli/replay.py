@@ -43,15 +43,19 @@ def chunk_diff(frame: int, recorded: np.ndarray, served: np.ndarray) -> ChunkDif
 
 def replay(rec: Recording, client: PolicyClient) -> list[ChunkDiff]:
     """Send every recorded frame on one session; one ChunkDiff per frame that asked for a
-    chunk. A frame the server refuses raises RecordingError naming it."""
+    chunk. A session or frame the server refuses raises ValueError naming it."""
     reset = rec.header["session"]
     diffs = []
-    with client.session(reset["instruction"], reset["denoising_steps"], reset["seed"]) as session:
+    try:
+        session = client.session(reset["instruction"], reset["denoising_steps"], reset["seed"])
+    except PolicyError as err:
+        raise ValueError(f"the server refused the recorded session ({reset}): {err}") from None
+    with session:
         for frame in rec.frames:
             try:
                 chunk = session.step(frame.observations, predict=frame.predict)
             except (PolicyError, KeyError, ValueError) as err:
-                raise RecordingError(f"frame {frame.index} was refused: {err}") from None
+                raise ValueError(f"frame {frame.index} was refused: {err}") from None
             if frame.chunk is not None and chunk is not None:
                 diffs.append(chunk_diff(frame.index, frame.chunk, chunk.actions))
     return diffs
@@ -67,13 +71,7 @@ def compare(rec: Recording, args: argparse.Namespace, connection: dict[str, Any]
     client = PolicyClient(args.server, model=model, **_client_paths(connection))
     with client:
         client.wait_ready()
-        served = _model_text(
-            {
-                "model": client.info.model,
-                "version": client.info.version,
-                "runtime": client.info.runtime,
-            }
-        )
+        served = _model_text(recording.model_info(client.info))
         print(f"replay of {args.file} ({_frames_text(rec)}) on {args.server}")
         print(f"model: recorded {_model_text(rec.header['model'])}, served {served}")
         diffs = replay(rec, client)
