@@ -15,7 +15,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping
 from concurrent import futures
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import grpc
 import numpy as np
@@ -27,6 +27,7 @@ from xil.v1 import policy_pb2 as pb
 from xil_server.checkpoint import CheckpointError
 from xil_server.config import LanguageConfig, TaskEmbeddingConfig
 from xil_server.language import InstructionError, example_instructions
+from xil_server.rtc import GUIDANCE_BETA, Prefix
 from xil_server.runtime.engine import PolicyEngine, example_observations
 from xil_server.samplers import StepRangeError
 from xil_server.serving.auth import TokenAuthInterceptor
@@ -47,10 +48,14 @@ from xil_server.serving.validation import (
     Received,
     RequestError,
     decode_frame,
+    decode_prefix,
     decode_window,
     echo,
     invalid,
 )
+
+if TYPE_CHECKING:
+    from xil_server.doors.openpi import OpenpiDoor
 
 log = logging.getLogger("xil.serve")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
@@ -61,6 +66,16 @@ WARM_UP_S = 600.0  # the warm-up's wait for its first batch (a slow model on a b
 def model_health_name(model: str) -> str:
     """Per-model name in the standard health service, e.g. ``xil.v1.PolicyService/lift``."""
     return f"{SERVICE_NAME}/{model}"
+
+
+def rtc_metadata(engine: PolicyEngine) -> dict[str, str]:
+    """PolicyInfo.metadata on real-time chunking (docs/rtc.md): ``rtc.methods``, a JSON list
+    of the prefix methods this model and runtime serve (empty: none), and, where guided is
+    among them, ``rtc.guidance_beta``, the cap on the guidance weight."""
+    out = {"rtc.methods": json.dumps(list(engine.rtc_methods))}
+    if "guided" in engine.rtc_methods:
+        out["rtc.guidance_beta"] = f"{GUIDANCE_BETA:g}"
+    return out
 
 
 def language_metadata(language: LanguageConfig | None) -> dict[str, str]:
@@ -131,6 +146,7 @@ class ModelHandle:
         if pointcloud:  # how the training point clouds were made: clients rebuild them so
             metadata["pointcloud"] = json.dumps(pointcloud)
         metadata.update(language_metadata(meta.policy.language()))
+        metadata.update(rtc_metadata(self.engine))
         if meta.evaluation:
             metadata.update({f"evaluation.{k}": json.dumps(v) for k, v in meta.evaluation.items()})
         return pb.PolicyInfo(
@@ -173,11 +189,13 @@ class ModelHandle:
         rng: np.random.Generator,
         caller: Caller,
         instruction: str = "",
+        prefix: Prefix | None = None,
     ) -> Answer:
         """Queue one request and wait for it, within the caller's deadline and while it is
         there (a cancel or a passed deadline also cancels the queued job)."""
         steps = self.check_steps(steps)
-        job = Job(window, steps, rng, caller.deadline, self.check_instruction(instruction))
+        instruction = self.check_instruction(instruction)
+        job = Job(window, steps, rng, caller.deadline, instruction, prefix=prefix)
         result = wait_result(self.batcher.submit(job), caller.deadline, caller.alive, self.name)
         return Answer(result.actions, job.steps, result.inference_ms)
 
@@ -208,9 +226,10 @@ class ModelHandle:
             raise CheckpointError(f"model {self.name!r}: the warm-up actions are not finite")
 
 
-def request_limit(models: Iterable[ModelHandle]) -> int:
+def request_limit(models: Iterable[ModelHandle], rows: int = 1) -> int:
     """Bytes a request may have: twice the largest observation window any served model
-    takes, plus 1 MiB for the instruction, options and framing."""
+    takes (times ``rows`` for a door that sends several in one request), plus 1 MiB for the
+    instruction, options and framing."""
     largest = 0
     for handle in models:
         frame = sum(
@@ -218,7 +237,7 @@ def request_limit(models: Iterable[ModelHandle]) -> int:
             for o in handle.engine.spec.observations
         )
         largest = max(largest, frame * handle.engine.config.obs_history)
-    return 2 * largest + (1 << 20)
+    return 2 * largest * rows + (1 << 20)
 
 
 class PolicyServicer:
@@ -258,7 +277,7 @@ class PolicyServicer:
             "Predict": (pb.PredictRequest, self.predict),
         }
         methods: dict[str, tuple[Callable[..., Any], Callable[[Any], bytes]]] = {
-            name: (self._unary(name, message_type, body), serialize)
+            name: (self.unary(name, message_type, body), serialize)
             for name, (message_type, body) in unary.items()
         }
         return raw_handlers(
@@ -306,21 +325,31 @@ class PolicyServicer:
         self.refusals.warning("%s: internal error %s: %s", method, type(err).__name__, err)
         return RequestError(grpc.StatusCode.INTERNAL, f"internal error: {type(err).__name__}")
 
-    def _unary(
-        self, method: str, message_type: Any, body: Callable[[Any, grpc.ServicerContext], T]
+    def unary(
+        self,
+        method: str,
+        message_type: Any,
+        body: Callable[[Any, grpc.ServicerContext], T],
+        limit: int | None = None,
     ) -> Callable[[Iterator[bytes], grpc.ServicerContext], T]:
-        """The stream-shaped behavior of a unary method: read and parse its one message,
-        run ``body``; a RequestError becomes the call's status. Counts every outcome."""
+        """The stream-shaped behavior of a unary method (of any service on this server):
+        read and parse its one message (at most ``limit`` bytes, by default
+        ``request_limit``), run ``body``; a RequestError becomes the call's status. Counts
+        every outcome under ``method``."""
+        limit = self.request_limit if limit is None else limit
 
         def behavior(requests: Iterator[bytes], context: grpc.ServicerContext) -> T:
             try:
                 with self.threads.hold():
                     raw = self._first(requests, context)
-                    request = parse(message_type, raw, method, self.request_limit)
+                    request = parse(message_type, raw, method, limit)
                     result = body(request, context)
             except RequestError as err:
                 self.metrics.responses.labels(method, err.code.name).inc()
-                if err.code == grpc.StatusCode.INVALID_ARGUMENT and "valid xil" in err.message:
+                if (
+                    err.code == grpc.StatusCode.INVALID_ARGUMENT
+                    and " is not a valid " in err.message
+                ):
                     self.refusals.warning("%s from %s: %s", method, context.peer(), err.message)
                 context.abort(err.code, err.message)
             except Exception as err:
@@ -361,6 +390,7 @@ class PolicyServicer:
             steps=opts.denoising_steps if opts.HasField("denoising_steps") else None,
             seed=opts.seed if opts.HasField("seed") else None,
             instruction=request.instruction,
+            prefix=request.prefix if request.HasField("prefix") else None,
         )
         return pb.PredictResponse(chunk=answer.chunk())
 
@@ -391,11 +421,14 @@ class PolicyServicer:
         steps: int | None = None,
         seed: int | None = None,
         instruction: str = "",
+        *,
+        prefix: pb.RtcPrefix | None = None,
     ) -> Answer:
         """What every door's predict comes down to: the same checks (keys, dtypes, shapes,
         finite and bounded values, step range, instruction), limits, drain, batching and
         metrics as ``Predict``, with ``observations`` shaped as Predict takes them
-        ((obs_history, *frame), or *frame with a history of 1). Raises RequestError."""
+        ((obs_history, *frame), or *frame with a history of 1). ``prefix``: a real-time
+        chunking prefix (stateless: its actions must be set). Raises RequestError."""
         with self.in_flight():
             self._refuse_if_draining()
             with self.work.hold():
@@ -410,8 +443,9 @@ class PolicyServicer:
                     engine.normalizer.observations,
                 )
                 rng = np.random.default_rng(seed)
+                rtc = None if prefix is None else decode_prefix(prefix, engine, None, False)
                 self._codec(handle.name, start)
-                return handle.run(window, steps, rng, caller, instruction)
+                return handle.run(window, steps, rng, caller, instruction, rtc)
 
     def stream_actions(
         self, requests: Iterator[bytes], context: grpc.ServicerContext
@@ -496,17 +530,25 @@ class _Stream:
         )
         index = session.frame_index + 1
         steps, rng = session.merged_options(frame.options, index)
-        if frame.predict:
-            # Validate before the frame joins the history: a refused frame changes nothing.
-            handle.check_steps(steps)
         if not frame.predict:
+            if frame.HasField("prefix"):
+                raise invalid("a frame with predict false computes no chunk: it takes no prefix")
             session.append(obs)
             return pb.StreamResponse(frame_index=index, ack=True)
+        # Validate before the frame joins the history: a refused frame changes nothing.
+        handle.check_steps(steps)
+        prefix = (
+            decode_prefix(frame.prefix, engine, session.previous, True)
+            if frame.HasField("prefix")
+            else None
+        )
         window = session.window(obs)
         self.servicer._codec(handle.name, start)
-        chunk = handle.predict(window, steps, rng, self.context, session.instruction)
+        caller = Caller.of(self.context)
+        answer = handle.run(window, steps, rng, caller, session.instruction, prefix)
         session.append(obs)  # only once answered: a refused frame never joins the history
-        return pb.StreamResponse(frame_index=index, chunk=chunk)
+        session.previous = answer.actions
+        return pb.StreamResponse(frame_index=index, chunk=answer.chunk())
 
 
 class AddressInUse(ConfigError):
@@ -535,6 +577,10 @@ class PolicyServer:
         if default not in self.models:
             raise ValueError(f"default_model {default!r} is not among {sorted(self.models)}")
         self.servicer = PolicyServicer(self.models, default, config, self.metrics, self.sessions)
+        from xil_server.doors import oip  # (imported here: the door imports this module)
+
+        # The Open Inference Protocol (KServe v2 / Triton) on the same port: xil_server/doors/oip.py
+        self.oip = oip.OpenInferenceDoor(self.servicer, self.health)
         # No maximum_concurrent_rpcs: grpcio would count calls from their arrival, before
         # authentication and before their message (calls.py); the servicer limits instead.
         self.executor = futures.ThreadPoolExecutor(
@@ -549,13 +595,23 @@ class PolicyServer:
                 ("grpc.so_reuseport", 0),
             ],
         )
-        self.server.add_generic_rpc_handlers((self.servicer.handlers(),))
+        self.server.add_generic_rpc_handlers((self.servicer.handlers(), *self.oip.handlers()))
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection(
-            (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server
+            (SERVICE_NAME, oip.SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME),
+            self.server,
         )
+        self.openpi = self._openpi_door()  # before _bind: a failed bind closes it
         self.port = self._bind(f"{config.host}:{config.port}")
         self.metrics_port: int | None = None
+
+    def _openpi_door(self) -> OpenpiDoor | None:
+        """openpi's websocket protocol over this servicer (``openpi.port``), or None."""
+        if self.config.openpi.port is None:
+            return None
+        from xil_server.doors.openpi import OpenpiDoor  # it imports this module
+
+        return OpenpiDoor(self.servicer, self.config.openpi, self.config.host, self.config.tokens())
 
     def _handle(self, name: str, engine: PolicyEngine) -> ModelHandle:
         def on_health(serving: bool) -> None:
@@ -580,10 +636,13 @@ class PolicyServer:
         return ModelHandle(name, engine, batcher)
 
     def _interceptors(self) -> list[grpc.ServerInterceptor]:
+        from xil_server.doors import oip
+
         # Health checks need no token: stalled ones are bounded like PolicyService calls,
-        # on the threads kept for them.
+        # on the threads kept for them. The Open Inference Protocol's probes are answered
+        # from the health service, and bounded the same way.
         health_check = BoundedUnary(
-            ("/grpc.health.v1.Health/Check",),
+            ("/grpc.health.v1.Health/Check", *oip.PROBES),
             self.servicer.watchdog,
             min(1.0, self.config.first_message_s),
             self.config.health_reserve,
@@ -594,7 +653,9 @@ class PolicyServer:
                 raise ConfigError("authentication is configured but no token was found")
             return [health_check]
         refused = self.metrics.responses
-        auth = TokenAuthInterceptor(tokens, lambda m: refused.labels(m, "UNAUTHENTICATED").inc())
+        auth = TokenAuthInterceptor(
+            tokens, lambda m: refused.labels(m, "UNAUTHENTICATED").inc(), oip.OPEN_METHODS
+        )
         return [health_check, auth]
 
     def _bind(self, address: str) -> int:
@@ -630,6 +691,8 @@ class PolicyServer:
             self.health.set(service, health_pb2.HealthCheckResponse.NOT_SERVING)
         self.server.start()
         try:
+            if self.openpi is not None:
+                self.openpi.start()
             for name, handle in self.models.items():
                 handle.warm_up()
                 self.health.set(model_health_name(name), health_pb2.HealthCheckResponse.SERVING)
@@ -638,6 +701,8 @@ class PolicyServer:
             raise
         self.health.set("", health_pb2.HealthCheckResponse.SERVING)
         self.health.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
+        if self.openpi is not None:
+            self.openpi.ready = True
         if self.config.metrics_port is not None:
             self.metrics_port = self.metrics.serve_http(
                 self.config.metrics_port, self.config.metrics_host
@@ -657,6 +722,8 @@ class PolicyServer:
         if not finished:
             self.sessions.cancel_all()
             self.servicer.watchdog.cancel_all()
+        if self.openpi is not None:  # replies on their way go out, then every connection closes
+            self.openpi.drain(min(grace, 1.0))
         # Handlers have returned (or were cancelled), but gRPC may still be sending their
         # responses: a short grace lets those complete; then every call is cancelled.
         self.server.stop(0.5).wait(timeout=1.0)
@@ -669,6 +736,9 @@ class PolicyServer:
 
     def close(self) -> None:
         self.executor.shutdown(wait=False, cancel_futures=True)  # idle RPC threads end
+        if self.openpi is not None:
+            self.openpi.close()
         self.sessions.shutdown()
+        self.oip.close()
         for handle in self.models.values():
             handle.batcher.close()
