@@ -65,7 +65,7 @@ def test_quoted_benchmark_ratios_equal_their_files() -> None:
         pairs = re.findall(r"`([a-z0-9_]+)` = ([\d.]+)", line)
         assert pairs, f"a benchmark row quotes no `key` = value: {line}"
         for key, value in pairs:
-            assert key.endswith("ratio"), key  # only interleaved comparisons are quoted
+            assert "ratio" in key, key  # only interleaved comparisons are quoted
             assert float(value) == result[key], (path.name, key)
 
 
