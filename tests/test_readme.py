@@ -77,7 +77,8 @@ SUMMARY = re.compile(
 )
 
 
-def covering_report(model: str, runtime: str, first: int, last: int) -> dict[str, Any]:
+def covering_reports(model: str, runtime: str, first: int, last: int) -> list[dict[str, Any]]:
+    out = []
     for path in sorted((ROOT / "results").glob("eval_*.json")):
         r = report(path)
         seeds = [e["seed"] for e in r["per_episode"]]
@@ -85,24 +86,34 @@ def covering_report(model: str, runtime: str, first: int, last: int) -> dict[str
             first,
             last,
         } <= set(seeds):
-            return r
-    raise AssertionError(f"no committed report of {model} ({runtime}) covers {first}..{last}")
+            out.append(r)
+    assert out, f"no committed report of {model} ({runtime}) covers {first}..{last}"
+    return out
+
+
+def agrees(r: dict[str, Any], block: tuple[str, ...]) -> bool:
+    """Whether report ``r`` holds what an evaluation output ``block`` shows for its seeds."""
+    _, _, n, first, last, percent, successes, episodes, length, requests = block
+    shown = [e for e in r["per_episode"] if int(first) <= e["seed"] <= int(last)]
+    return (
+        len(shown) == int(n) == int(episodes)
+        and int(successes) == sum(e["success"] for e in shown)
+        and float(percent) == round(100 * int(successes) / int(n), 1)
+        and float(length) == round(float(np.mean([e["length"] for e in shown])), 1)
+        and (int(n) != r["episodes"] or int(requests) == r["requests"])
+    )
 
 
 def test_shown_evaluation_output_agrees_with_the_reports() -> None:
-    """The `make demo` and `xil eval` outputs shown are what the committed reports hold for
-    those seeds: evaluations are seeded, so they replay exactly."""
+    """The `make demo` and `xil eval` outputs shown are what a committed report of the same
+    model and seeds holds: evaluations are seeded, so they replay exactly. (Several models
+    may share a name, e.g. a retrained candidate: one of their reports must agree.)"""
     blocks = SUMMARY.findall(README)
     assert len(blocks) >= 2
-    for model, runtime, n, first, last, percent, successes, episodes, length, requests in blocks:
-        r = covering_report(model, runtime, int(first), int(last))
-        episodes_shown = [e for e in r["per_episode"] if int(first) <= e["seed"] <= int(last)]
-        assert len(episodes_shown) == int(n) == int(episodes)
-        assert int(successes) == sum(e["success"] for e in episodes_shown)
-        assert float(percent) == round(100 * int(successes) / int(n), 1)
-        assert float(length) == round(float(np.mean([e["length"] for e in episodes_shown])), 1)
-        if int(n) == r["episodes"]:
-            assert int(requests) == r["requests"]
+    for block in blocks:
+        model, runtime, _, first, last = block[:5]
+        candidates = covering_reports(model, runtime, int(first), int(last))
+        assert any(agrees(r, block) for r in candidates), block
 
 
 @pytest.mark.parametrize(
