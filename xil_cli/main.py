@@ -12,39 +12,9 @@ from typing import Any
 
 
 def _demos(args: argparse.Namespace) -> int:
-    from clients.sim.env import EnvOptions
-    from clients.sim.pointcloud import PointCloudConfig
-    from training.demos import record_demos
+    from xil_cli.demos import run
 
-    def _csv(text: str) -> tuple[str, ...]:
-        return tuple(part.strip() for part in text.split(",") if part.strip())
-
-    cloud = None
-    if args.pointcloud:
-        cloud = PointCloudConfig(
-            num_points=args.pointcloud,
-            cameras=_csv(args.pointcloud_cameras) or PointCloudConfig.cameras,
-            rgb=args.pointcloud_rgb,
-            sampling=args.pointcloud_sampling,
-            image_size=args.image_size,
-        )
-    options = EnvOptions.create(
-        _csv(args.cameras), image_size=args.image_size, depth=args.depth, pointcloud=cloud
-    )
-    summary = record_demos(
-        args.task,
-        args.episodes,
-        args.out,
-        seed_start=args.seed_start,
-        max_steps=args.max_steps,
-        progress=not args.quiet,
-        options=options,
-    )
-    print(
-        f"xil demos: attempted {summary.attempted}, kept {summary.kept} successful episodes "
-        f"({summary.total_steps} steps) in {summary.seconds:.1f} s -> {args.out}"
-    )
-    return 0 if summary.kept == args.episodes else 1
+    return run(args, _command_line(args))
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -324,11 +294,27 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("demos", help="record scripted demonstrations to HDF5")
-    p.add_argument("--task", default="Lift")
+    p.add_argument(
+        "--task", default="Lift", help="a task (docs/tasks.md); --measure-only: a list or all"
+    )
     p.add_argument("--episodes", type=int, required=True)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--seed-start", type=int, default=0)
-    p.add_argument("--max-steps", type=int, default=200)
+    p.add_argument("--out", type=Path, required=True, help="HDF5 file (--measure-only: OUT.md)")
+    p.add_argument("--seed-start", type=int, default=0, help="demo seeds stay below 100000")
+    p.add_argument("--max-steps", type=int, default=None, help="default: the task's horizon")
+    p.add_argument(
+        "--perturb",
+        default="",
+        help="DART-style: execute the expert's actions perturbed, record the clean ones, "
+        "e.g. sigma=0.2,push_prob=0.02,push_steps=5,push_scale=0.5,seed=0",
+    )
+    p.add_argument(
+        "--measure-only",
+        action="store_true",
+        help="run the experts without recording; write the success table OUT.md and OUT.json",
+    )
+    p.add_argument(
+        "--resume", action="store_true", help="--measure-only: keep tasks measured already"
+    )
     p.add_argument(
         "--cameras",
         default="",
