@@ -161,3 +161,48 @@ def test_record_demos_crash_leaves_no_file(tmp_path: Path, monkeypatch: pytest.M
     with pytest.raises(RuntimeError, match="simulated crash"):
         record_demos("Lift", 1, tmp_path / "lift.hdf5", progress=False)
     assert list(tmp_path.iterdir()) == []
+
+
+def _axis_angle_quat(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = axis / np.linalg.norm(axis)
+    return np.array([*(axis * np.sin(angle / 2)), np.cos(angle / 2)])  # xyzw
+
+
+@pytest.mark.parametrize("angle", [1e-8, 0.3, 2.0, np.pi - 1e-6])
+def test_rotation_vector_inverts_an_axis_angle_rotation(angle: float) -> None:
+    from clients.sim.experts.base import quat_to_matrix, rotation_vector
+
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    rot = quat_to_matrix(_axis_angle_quat(axis, angle))
+    np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(rotation_vector(rot), axis * angle, atol=1e-5)
+
+
+def test_top_down_frame_and_orientation_command() -> None:
+    """top_down(yaw) points the gripper's z axis down with its x axis at heading yaw; a gripper
+    yawed 0.2 rad past the target is commanded back about -z."""
+    from clients.sim.experts.base import orientation_command, quat_yaw, top_down
+
+    frame = top_down(0.7)
+    assert np.linalg.det(frame) == pytest.approx(1.0)
+    np.testing.assert_allclose(frame[:, 2], [0.0, 0.0, -1.0])
+    np.testing.assert_allclose(frame[:, 0], [np.cos(0.7), np.sin(0.7), 0.0])
+    # The gripper at heading 0.9: pi about x (pointing down), then 0.9 about world z.
+    down = _axis_angle_quat(np.array([1.0, 0.0, 0.0]), np.pi)
+    yawed = _quat_mul(_axis_angle_quat(np.array([0.0, 0.0, 1.0]), 0.9), down)
+    assert quat_yaw(yawed) == pytest.approx(0.9)
+    np.testing.assert_allclose(orientation_command(yawed, frame, 3.0), [0, 0, -0.6], atol=1e-9)
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of xyzw quaternions (a after b)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )

@@ -144,6 +144,7 @@ def test_measure_only_writes_the_table(tmp_path: Path, capsys: pytest.CaptureFix
     assert main(["demos", "--measure-only", "--task", "Lift", "--episodes", "2", "--out",
                  str(out), "--quiet", "--resume"]) == 0  # fmt: skip
     assert f"Lift: kept {out / 'Lift.json'}" in capsys.readouterr().out
+    assert "| Stack | StackExpert |" in out.with_suffix(".md").read_text()  # still in the table
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,8 @@ scripted experts and write their success table.
 the demonstration seeds ``seed_start .. seed_start + episodes - 1``, writes each task's result
 to ``results/experts/<task>.json`` as soon as it is measured (``--resume`` keeps those measured
 with the same settings and commit, so an interrupted run goes on where it stopped), then the
-table ``results/experts.md`` and ``results/experts.json``.
+table ``results/experts.md`` and ``results/experts.json`` of every task measured there (each
+row names the commit it was measured at).
 """
 
 from __future__ import annotations
@@ -81,7 +82,6 @@ def _measure(args: argparse.Namespace, command: str, perturb: Perturbation | Non
     out = Path(args.out)
     per_task = out.with_suffix("") if out.suffix else out
     per_task.mkdir(parents=True, exist_ok=True)
-    rows: list[dict[str, Any]] = []
     for task in _tasks(args.task):
         path = per_task / f"{task}.json"
         settings = {
@@ -95,7 +95,6 @@ def _measure(args: argparse.Namespace, command: str, perturb: Perturbation | Non
             old = json.loads(path.read_text())
             if old.get("settings") == settings:
                 print(f"xil demos: {task}: kept {path} (same settings and commit)")
-                rows.append(old)
                 continue
         row = measure_expert(
             task,
@@ -110,10 +109,17 @@ def _measure(args: argparse.Namespace, command: str, perturb: Perturbation | Non
         row["date"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         path.write_text(json.dumps(row, indent=2) + "\n")
         print(f"xil demos: {task}: {row['successes']}/{row['episodes']} -> {path}")
-        rows.append(row)
-    write_expert_table(per_task, rows, command)
+    write_expert_table(per_task, _measured(per_task), command)
     print(per_task.with_suffix(".md").read_text())
     return 0
+
+
+def _measured(per_task: Path) -> list[dict[str, Any]]:
+    """Every task measured in ``per_task`` (this run's and earlier ones'), in registry order."""
+    from clients.sim.tasks import TASKS
+
+    paths = [per_task / f"{task}.json" for task in TASKS]
+    return [json.loads(p.read_text()) for p in paths if p.exists()]
 
 
 def write_expert_table(base: Path, rows: list[dict[str, Any]], command: str) -> None:

@@ -69,9 +69,13 @@ def rotation_vector(rot: np.ndarray) -> np.ndarray:
     axis = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
     if angle < 1e-6:
         return 0.5 * axis  # small-angle limit
-    if np.pi - angle < 1e-4:  # axis from the symmetric part, where the skew part vanishes
-        axis = np.sqrt(np.clip((np.diag(rot) + 1.0) / 2.0, 0.0, None))
-        return angle * axis
+    if np.pi - angle < 1e-4:
+        # Near pi the skew part vanishes: the axis a comes from (R + R^T + 2I) / 4 = a a^T
+        # (its largest column), its sign from what is left of the skew part.
+        outer = (rot + rot.T + 2.0 * np.eye(3)) / 4.0
+        k = int(np.argmax(np.diag(outer)))
+        unit = outer[:, k] / np.sqrt(outer[k, k])
+        return angle * (unit if float(unit @ axis) >= 0 else -unit)
     return angle * axis / (2.0 * np.sin(angle))
 
 
