@@ -139,12 +139,17 @@ def test_measure_only_writes_the_table(tmp_path: Path, capsys: pytest.CaptureFix
         assert (
             f"| {task} | {row['expert']} | 0-1 | 2/2 | 100 %" in out.with_suffix(".md").read_text()
         )
-    # --resume keeps what was measured with the same settings and commit.
+    # --resume keeps what was measured with the same settings, at whatever commit it was.
+    lift = json.loads((out / "Lift.json").read_text())
+    lift["settings"]["commit"] = "an-older-commit"
+    (out / "Lift.json").write_text(json.dumps(lift))
     capsys.readouterr()
     assert main(["demos", "--measure-only", "--task", "Lift", "--episodes", "2", "--out",
                  str(out), "--quiet", "--resume"]) == 0  # fmt: skip
     assert f"Lift: kept {out / 'Lift.json'}" in capsys.readouterr().out
-    assert "| Stack | StackExpert |" in out.with_suffix(".md").read_text()  # still in the table
+    table_md = out.with_suffix(".md").read_text()
+    assert "| Stack | StackExpert |" in table_md  # still in the table
+    assert "| an-older-com |" in table_md  # the row kept, with its commit
 
 
 @pytest.fixture(scope="module")

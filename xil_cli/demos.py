@@ -4,7 +4,7 @@ scripted experts and write their success table.
 ``--measure-only --task all --episodes 100 --out results/experts`` runs each task's expert on
 the demonstration seeds ``seed_start .. seed_start + episodes - 1``, writes each task's result
 to ``results/experts/<task>.json`` as soon as it is measured (``--resume`` keeps those measured
-with the same settings and commit, so an interrupted run goes on where it stopped), then the
+with the same settings, so an interrupted run goes on where it stopped), then the
 table ``results/experts.md`` and ``results/experts.json`` of every task measured there (each
 row names the commit it was measured at).
 """
@@ -91,11 +91,9 @@ def _measure(args: argparse.Namespace, command: str, perturb: Perturbation | Non
             "perturb": None if perturb is None else perturb.to_dict(),
             "commit": commit,
         }
-        if args.resume and path.exists():
-            old = json.loads(path.read_text())
-            if old.get("settings") == settings:
-                print(f"xil demos: {task}: kept {path} (same settings and commit)")
-                continue
+        if args.resume and path.exists() and _same_settings(json.loads(path.read_text()), settings):
+            print(f"xil demos: {task}: kept {path} (same settings)")
+            continue
         row = measure_expert(
             task,
             args.episodes,
@@ -112,6 +110,13 @@ def _measure(args: argparse.Namespace, command: str, perturb: Perturbation | Non
     write_expert_table(per_task, _measured(per_task), command)
     print(per_task.with_suffix(".md").read_text())
     return 0
+
+
+def _same_settings(row: dict[str, Any], settings: dict[str, Any]) -> bool:
+    """The same episodes, seeds, steps and perturbation; the commit may differ (the table
+    shows each row's)."""
+    old = {k: v for k, v in row.get("settings", {}).items() if k != "commit"}
+    return old == {k: v for k, v in settings.items() if k != "commit"}
 
 
 def _measured(per_task: Path) -> list[dict[str, Any]]:

@@ -29,6 +29,8 @@ class LiftExpert:
     """Proportional four-phase scripted expert; ``act`` maps a robosuite obs dict to an action."""
 
     name = "LiftExpert"
+    lost_distance = 0.03  # cube centre this far from the grip site: not held
+    min_gap = 0.004  # finger opening (m) below which the gripper closed on nothing
 
     def __init__(
         self,
@@ -45,9 +47,6 @@ class LiftExpert:
         self.pos_gain = pos_gain  # action units per metre of error
         self.yaw_gain = yaw_gain  # action units per radian of error
         self.reset()
-
-    lost_distance = 0.03  # cube centre this far from the grip site: not held
-    min_gap = 0.004  # finger opening (m) below which the gripper closed on nothing
 
     def reset(self, env: Any | None = None) -> None:
         self.phase = Phase.APPROACH
