@@ -31,6 +31,14 @@ class ScriptedExpert(Protocol):
     def act(self, obs: Mapping[str, np.ndarray]) -> np.ndarray: ...
 
 
+def holds(obs: Mapping[str, np.ndarray], point: np.ndarray, lost: float, min_gap: float) -> bool:
+    """The fingers hold what is at ``point`` (3,): it is within ``lost`` metres of the grip
+    site, and the fingers stopped more than ``min_gap`` metres apart (closed on something)."""
+    eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+    gap = float(obs["robot0_gripper_qpos"][0] - obs["robot0_gripper_qpos"][1])
+    return float(np.linalg.norm(np.asarray(point, dtype=np.float64) - eef)) < lost and gap > min_gap
+
+
 def quat_yaw(quat_xyzw: np.ndarray) -> float:
     """Heading of the body's x axis projected on the horizontal plane."""
     x, y, z, w = (float(v) for v in quat_xyzw)

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from clients.sim.experts.base import CLOSE, OPEN, quat_to_matrix, rotation_vector, toward
+from clients.sim.experts.base import CLOSE, OPEN, holds, quat_to_matrix, rotation_vector, toward
 
 Obs = Mapping[str, np.ndarray]
 
@@ -101,10 +101,7 @@ class DoorExpert:
         return rotation_vector(target @ quat_to_matrix(obs["robot0_eef_quat"]).T)
 
     def holding(self, obs: Obs) -> bool:
-        eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
-        gap = float(obs["robot0_gripper_qpos"][0] - obs["robot0_gripper_qpos"][1])
-        near = float(np.linalg.norm(np.asarray(obs["handle_pos"]) - eef)) < self.lost_distance
-        return near and gap > self.min_gap
+        return holds(obs, obs["handle_pos"], self.lost_distance, self.min_gap)
 
     def _advance(self, obs: Obs) -> None:
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)

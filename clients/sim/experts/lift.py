@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from clients.sim.experts.base import CLOSE, OPEN, quat_yaw, wrap_quarter
+from clients.sim.experts.base import CLOSE, OPEN, holds, quat_yaw, wrap_quarter
 
 
 class Phase(Enum):
@@ -56,11 +56,10 @@ class LiftExpert:
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         cube = np.asarray(obs["cube_pos"], dtype=np.float64)
         yaw_err = wrap_quarter(quat_yaw(obs["cube_quat"]) - quat_yaw(obs["robot0_eef_quat"]))
-        gap = float(obs["robot0_gripper_qpos"][0] - obs["robot0_gripper_qpos"][1])
-        self._advance(eef, cube, yaw_err, gap)
+        self._advance(eef, cube, yaw_err, holds(obs, cube, self.lost_distance, self.min_gap))
         return self._command(eef, cube, yaw_err)
 
-    def _advance(self, eef: np.ndarray, cube: np.ndarray, yaw_err: float, gap: float) -> None:
+    def _advance(self, eef: np.ndarray, cube: np.ndarray, yaw_err: float, held: bool) -> None:
         """Phase transitions; each depends only on the current observation and counter."""
         xy_err = float(np.linalg.norm(cube[:2] - eef[:2]))
         if self.phase is Phase.APPROACH:
@@ -75,11 +74,8 @@ class LiftExpert:
             self.grasp_count += 1
             if self.grasp_count >= self.grasp_steps:
                 self.phase = Phase.LIFT
-        elif not self._holding(eef, cube, gap):
+        elif not held:
             self.phase, self.grasp_count = Phase.APPROACH, 0  # dropped: grasp it again
-
-    def _holding(self, eef: np.ndarray, cube: np.ndarray, gap: float) -> bool:
-        return float(np.linalg.norm(cube - eef)) < self.lost_distance and gap > self.min_gap
 
     def _command(self, eef: np.ndarray, cube: np.ndarray, yaw_err: float) -> np.ndarray:
         action = np.zeros(7)

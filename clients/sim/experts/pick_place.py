@@ -22,6 +22,7 @@ import numpy as np
 from clients.sim.experts.base import (
     CLOSE,
     OPEN,
+    holds,
     orientation_command,
     quat_yaw,
     top_down,
@@ -105,10 +106,7 @@ class PickAndPlaceExpert:
         self.phase, self.count = phase, 0
 
     def holding(self, obs: Obs) -> bool:
-        eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
-        gap = float(obs["robot0_gripper_qpos"][0] - obs["robot0_gripper_qpos"][1])
-        near = float(np.linalg.norm(self.grasp_point(obs) - eef)) < self.lost_distance
-        return near and gap > self.min_gap
+        return holds(obs, self.grasp_point(obs), self.lost_distance, self.min_gap)
 
     def placed(self, obs: Obs) -> bool:
         err = self.object_point(obs) - self.place_point(obs)
