@@ -192,3 +192,23 @@ def test_eval_runs_the_task(task_server: str, task: str) -> None:
     report = evaluate(cfg, progress=False)
     assert report["episodes"] == 1 and report["per_episode"][0]["length"] == 4
     assert report["per_episode"][0]["seed"] == EVAL_SEED_START
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_eval_runs_for_the_tasks_horizon_by_default(
+    task: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`xil eval --task T` without --horizon runs T's registry horizon (Can and Square need
+    400 steps; a fixed 200 cut their episodes short)."""
+    import clients.sim.evaluate as evaluate_module
+
+    seen: list[int] = []
+
+    def evaluate(cfg: Any, progress: bool = True) -> dict[str, Any]:
+        seen.append(cfg.horizon)
+        return {}
+
+    monkeypatch.setattr(evaluate_module, "evaluate", evaluate)
+    monkeypatch.setattr(evaluate_module, "print_summary", lambda report: None)
+    assert main(["eval", "--task", task, "--episodes", "1", "--quiet"]) == 0
+    assert seen == [TASKS[task].horizon]

@@ -123,13 +123,14 @@ def _eval(args: argparse.Namespace) -> int:
     if args.suite:
         return _eval_suite(args)
     from clients.sim.evaluate import EvalConfig, evaluate, print_summary
+    from clients.sim.tasks import task_spec
 
     cfg = EvalConfig(
         **_run_options(args),
         task=args.task,
         episodes=args.episodes,
         seed_start=args.seed_start,
-        horizon=args.horizon or 200,
+        horizon=args.horizon or task_spec(args.task).horizon,
         instruction=args.instruction,
         pointcloud_cameras=[c.strip() for c in args.pointcloud_cameras.split(",") if c.strip()]
         or None,
@@ -428,7 +429,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--horizon",
         type=int,
         default=None,
-        help="steps per episode (default 200; --suite: the suite's, e.g. 280 for libero_object)",
+        help="steps per episode (default: the task's, e.g. 200 for Lift, 400 for PickPlaceCan; "
+        "--suite: the suite's, e.g. 280 for libero_object)",
     )
     p.add_argument("--model-name", default="", help="model to ask the server for")
     p.add_argument("--report", type=Path, default=None, help="write the JSON report here")
