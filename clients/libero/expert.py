@@ -47,12 +47,12 @@ class Footprint:
     narrow: np.ndarray | None
 
 
-def footprint(env: Any, name: str) -> Footprint:
-    """From the corners of the collision geoms' bounding boxes of ``name``'s body subtree
-    (privileged simulator state, as the expert's object poses are)."""
+def corners(env: Any, name: str) -> np.ndarray:
+    """(8 * G, 3) world corners of the bounding boxes of the G collision geoms in ``name``'s
+    body subtree (privileged simulator state, as the expert's object poses are)."""
     model, data = env.sim.model, env.sim.data
     root = model.body_name2id(env.objects_dict[name].root_body)
-    corners = []
+    out = []
     signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
     for g in range(model.ngeom):
         body = model.geom_bodyid[g]
@@ -62,13 +62,64 @@ def footprint(env: Any, name: str) -> Footprint:
             continue
         centre, half = model.geom_aabb[g][:3], model.geom_aabb[g][3:]
         rot = data.geom_xmat[g].reshape(3, 3)
-        corners.append(data.geom_xpos[g] + (centre + signs * half) @ rot.T)
-    pts = np.concatenate(corners)
+        out.append(data.geom_xpos[g] + (centre + signs * half) @ rot.T)
+    return np.concatenate(out)
+
+
+def footprint(env: Any, name: str) -> Footprint:
+    """The top, bottom and narrow direction of ``name``'s collision geometry (``corners``)."""
+    pts = corners(env, name)
     xy = pts[:, :2] - pts[:, :2].mean(axis=0)
     _, axes = np.linalg.eigh(np.cov(xy.T))  # ascending: axes[:, 0] is the narrow direction
     widths = np.ptp(xy @ axes, axis=0)
     narrow = axes[:, 0] if widths[1] > 1.2 * widths[0] else None
     return Footprint(float(pts[:, 2].max()), float(pts[:, 2].min()), narrow)
+
+
+def obstacles(env: Any, target: str) -> np.ndarray:
+    """(N, 3) collision-box corners of every movable object but ``target``: what the hand
+    must not land on."""
+    return np.concatenate([corners(env, n) for n in env.objects_dict if n != target])
+
+
+def hand_clearance(yaw: float, grip: np.ndarray, points: np.ndarray) -> float:
+    """How far (m) the nearest of ``points`` (N, 3) that stands above the hand's bottom lies
+    outside the Panda hand's horizontal rectangle when the grip site is at ``grip`` and the
+    fingers close along heading ``yaw``; negative: inside. The hand's collision box, measured
+    in the sim (robosuite 1.4.0's Panda gripper): half-extents HAND_HALF_LENGTH along the
+    closing direction, HAND_HALF_WIDTH across it, bottom HAND_BOTTOM above the grip site."""
+    high = points[points[:, 2] > grip[2] + HAND_BOTTOM]
+    if not len(high):
+        return np.inf
+    c, s = np.cos(yaw), np.sin(yaw)
+    rel = high[:, :2] - grip[:2]
+    along = np.abs(rel @ np.array([c, s])) - HAND_HALF_LENGTH
+    across = np.abs(rel @ np.array([-s, c])) - HAND_HALF_WIDTH
+    outside = np.hypot(np.maximum(along, 0), np.maximum(across, 0))
+    inside = np.minimum(np.maximum(along, across), 0)
+    return float(np.min(outside + inside))
+
+
+HAND_HALF_LENGTH = 0.103  # Panda hand collision box, along the fingers' closing direction
+HAND_HALF_WIDTH = 0.032  # across it
+HAND_BOTTOM = 0.026  # its lowest point above the grip site (robot0_eef_pos)
+CLEARANCE = 0.01  # wanted gap between the hand and any other object at the grasp
+# How far the closing direction may turn off a box's narrow axis (rad): 0.4 still spans the
+# cream cheese box (4.2 x 8.2 cm) within the 8 cm opening.
+BOX_TURN = 0.4
+
+
+def grasp_yaw(base: float, round_: bool, grip: np.ndarray, points: np.ndarray) -> float:
+    """The closing heading for the grasp: ``base`` (a box's narrow axis, or the fingers' heading
+    now for a round object) unless the hand would then come within CLEARANCE of another object;
+    then the turn (within BOX_TURN for a box, any for a round object) that leaves the widest
+    gap, the smallest such turn on ties."""
+    reach = np.pi / 2 if round_ else BOX_TURN
+    turns = sorted(np.linspace(-reach, reach, 33), key=abs)  # 0 first
+    gaps = [hand_clearance(base + t, grip, points) for t in turns]
+    clear = [t for t, gap in zip(turns, gaps, strict=True) if gap >= CLEARANCE]
+    turn = clear[0] if clear else turns[int(np.argmax(gaps))]
+    return wrap_half(base + turn)
 
 
 def finger_yaw(quat_xyzw: np.ndarray) -> float:
@@ -117,9 +168,14 @@ class BasketExpert:
     def reset(self) -> None:
         self.phase = Phase.HOVER
         self.count = 0
+        self.yaw: float | None = None  # the closing heading of the grasp, chosen on the first act
 
-    def act(self, obs: Mapping[str, np.ndarray], shape: Footprint) -> np.ndarray:
-        """``shape``: the target's footprint now (``footprint(env, target)``)."""
+    def act(
+        self, obs: Mapping[str, np.ndarray], shape: Footprint, points: np.ndarray | None = None
+    ) -> np.ndarray:
+        """``shape``: the target's footprint now (``footprint(env, target)``); ``points``: the
+        other objects (``obstacles(env, target)``), read on the first call to choose the
+        grasp's heading clear of them; None: a box's narrow axis, a round object's any."""
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         obj = np.asarray(obs[f"{self.target}_pos"], dtype=np.float64)
         basket = np.asarray(obs[f"{self.basket}_pos"], dtype=np.float64)
@@ -131,10 +187,14 @@ class BasketExpert:
             shape.bottom + self.floor_clearance,
         )
         grip = np.array([obj[0], obj[1], height])
+        now = finger_yaw(obs["robot0_eef_quat"])
+        if self.yaw is None and (shape.narrow is not None or points is not None):
+            base = now if shape.narrow is None else float(np.arctan2(*shape.narrow[::-1]))
+            round_ = shape.narrow is None
+            self.yaw = base if points is None else grasp_yaw(base, round_, grip, points)
         yaw_err = 0.0
-        if shape.narrow is not None and self.phase.value <= Phase.DESCEND.value:
-            wanted = float(np.arctan2(shape.narrow[1], shape.narrow[0]))
-            yaw_err = wrap_half(wanted - finger_yaw(obs["robot0_eef_quat"]))
+        if self.yaw is not None and self.phase.value <= Phase.DESCEND.value:
+            yaw_err = wrap_half(self.yaw - now)
         goal, gripper = self._goal(eef, grip, basket, yaw_err)
         action = np.zeros(7)
         if goal is not None:
@@ -185,39 +245,81 @@ def rollout(sim: Any, env: Any, episode: Any, expert: BasketExpert) -> dict[str,
     obs = sim.reset(env, episode)
     expert.reset()
     for step in range(episode.horizon):
-        action = expert.act(obs, footprint(env.env.env, expert.target))
+        raw = env.env.env
+        points = obstacles(raw, expert.target) if step == 0 else None
+        action = expert.act(obs, footprint(raw, expert.target), points)
         obs = sim.step(env, action.astype(np.float64))
         if sim.success(env):
             return {**episode.label(), "success": True, "length": step + 1, "latencies_ms": []}
     return {**episode.label(), "success": False, "length": episode.horizon, "latencies_ms": []}
 
 
-def measure(suite: str, tasks: str, init_states: str) -> dict[str, Any]:
-    """The expert on the official init states of ``tasks`` (state only, no rendering)."""
-    from clients.libero.evaluate import LiberoSim, Observations, SuiteConfig, per_task
+def soft_reset(env: Any) -> None:
+    """Reset without rebuilding the model from XML (robosuite's ``hard_reset``): about 3 s
+    saved per episode. Every episode then sets a full sim state (an init state), so the
+    rebuild changes nothing the episode sees."""
+    env.env.env.hard_reset = False
+
+
+def task_file(out: Path, index: int) -> Path:
+    """One task's measurement: OUT.task<index>.json, kept so that a rerun resumes."""
+    return out.with_name(f"{out.name}.task{index}.json")
+
+
+def measure_task(suite: str, index: int, init_states: str, out: Path) -> dict[str, Any]:
+    """The expert on task ``index``'s official init states (state only, no rendering),
+    written to ``task_file(out, index)``; read back instead when that file has the same init
+    states."""
+    from clients.libero.evaluate import LiberoSim, Observations, SuiteConfig
     from clients.libero.suite import HORIZONS
+    from xil_cli.record import git_commit
+
+    cfg = SuiteConfig(suite=suite, tasks=str(index), init_states=init_states)
+    (task,) = cfg.task_list()
+    episodes = cfg.episode_list([task])
+    wanted = [e.init_state for e in episodes]
+    path = task_file(out, index)
+    if path.exists():
+        done = json.loads(path.read_text())
+        if [e["init_state"] for e in done["per_episode"]] == wanted:
+            print(f"task {index}: measured before ({path}), kept", flush=True)
+            return dict(done)
+    start = time.perf_counter()
+    sim = LiberoSim(suite, Observations((), (), ()), HORIZONS[suite])
+    expert = BasketExpert(_target(task))
+    env = sim.make(str(index))
+    soft_reset(env)
+    results = []
+    try:
+        for episode in episodes:
+            results.append(rollout(sim, env, episode, expert))
+            print(
+                f"task {index} init state {episode.init_state}: "
+                f"{'success' if results[-1]['success'] else 'failure'} "
+                f"({results[-1]['length']} steps)",
+                flush=True,
+            )
+    finally:
+        sim.close(env)
+    done = {
+        "task": index,
+        "git_commit": git_commit(),
+        "seconds": time.perf_counter() - start,
+        "per_episode": [{k: v for k, v in e.items() if k != "latencies_ms"} for e in results],
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(done, indent=2) + "\n")
+    return done
+
+
+def combine(suite: str, parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """The suite report from per-task measurements (``measure_task``)."""
+    from clients.libero.evaluate import per_task
+    from clients.libero.suite import HORIZONS, task
     from clients.sim.runner import summarize
 
-    start = time.perf_counter()
-    cfg = SuiteConfig(suite=suite, tasks=tasks, init_states=init_states)
-    chosen = cfg.task_list()
-    sim = LiberoSim(suite, Observations((), (), ()), HORIZONS[suite])
-    results = []
-    for task in chosen:
-        expert = BasketExpert(_target(task))
-        env = sim.make(str(task.index))
-        try:
-            for episode in cfg.episode_list([task]):
-                results.append(rollout(sim, env, episode, expert))
-                print(
-                    f"task {task.index} init state {episode.init_state}: "
-                    f"{'success' if results[-1]['success'] else 'failure'} "
-                    f"({results[-1]['length']} steps)",
-                    flush=True,
-                )
-        finally:
-            sim.close(env)
-    rows = per_task(chosen, results)
+    results = [{**e, "latencies_ms": []} for p in parts for e in p["per_episode"]]
+    rows = per_task([task(suite, p["task"]) for p in parts], results)
     return {
         **summarize(results),
         "suite": suite,
@@ -227,7 +329,8 @@ def measure(suite: str, tasks: str, init_states: str) -> dict[str, Any]:
             {k: v for k, v in r.items() if k not in ("latency_ms", "requests")} for r in rows
         ],
         "expert": "BasketExpert",
-        "seconds": time.perf_counter() - start,
+        "seconds": float(sum(p["seconds"] for p in parts)),
+        "task_commits": {str(p["task"]): p["git_commit"] for p in parts},
         "per_episode": [{k: v for k, v in e.items() if k != "latencies_ms"} for e in results],
     }
 
@@ -249,20 +352,30 @@ def table(report: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     import sys
 
-    from xil_cli.record import git_commit
+    from clients.libero.suite import num_tasks, parse_ranges
 
     parser = argparse.ArgumentParser(prog="python -m clients.libero.expert", description=__doc__)
     parser.add_argument("--suite", default="libero_object", choices=["libero_object"])
-    parser.add_argument("--tasks", default="")
-    parser.add_argument("--init-states", default="")
-    parser.add_argument("--out", type=Path, required=True, help="writes OUT.json and OUT.md")
+    parser.add_argument("--tasks", default="", help="e.g. 0,3-5 (default all)")
+    parser.add_argument("--init-states", default="", help="e.g. 0-9 (default all 50)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="writes OUT.json and OUT.md, and OUT.task<i>.json per task (kept: a rerun "
+        "measures only the tasks without one)",
+    )
     args = parser.parse_args(argv)
-    report = measure(args.suite, args.tasks, args.init_states)
-    report["command"] = " ".join(["python -m clients.libero.expert", *(argv or sys.argv[1:])])
-    report["git_commit"] = git_commit()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
-    args.out.with_suffix(".md").write_text(table(report))
+    n = num_tasks(args.suite)
+    indices = parse_ranges(args.tasks, n, "--tasks") if args.tasks else list(range(n))
+    parts = []
+    for index in indices:
+        parts.append(measure_task(args.suite, index, args.init_states, args.out))
+        report = combine(args.suite, parts)
+        report["command"] = " ".join(["python -m clients.libero.expert", *(argv or sys.argv[1:])])
+        report["git_commit"] = parts[-1]["git_commit"]
+        args.out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
+        args.out.with_suffix(".md").write_text(table(report))
     print(table(report))
     return 0
 
