@@ -7,7 +7,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.libero.expert import BasketExpert, Footprint, Phase, finger_yaw, wrap_half
+from clients.libero.expert import (
+    BOX_TURN,
+    CLEARANCE,
+    HAND_BOTTOM,
+    HAND_HALF_LENGTH,
+    HAND_HALF_WIDTH,
+    BasketExpert,
+    Footprint,
+    Phase,
+    finger_yaw,
+    grasp_yaw,
+    hand_clearance,
+    wrap_half,
+)
 
 
 def _quat_xyzw(matrix: np.ndarray) -> np.ndarray:
@@ -97,3 +110,51 @@ def test_action_points_at_the_hover_goal_and_aligns_the_fingers() -> None:
     np.testing.assert_allclose(action[:3], np.clip(expert.gain * (hover - eef), -1, 1), atol=1e-6)
     assert abs(action[5]) == pytest.approx(min(1.0, expert.yaw_gain * np.pi / 2))
     assert action[6] == -1.0
+
+
+GRIP = np.array([0.0, 0.0, 0.012])
+
+
+def test_hand_clearance_against_the_hand_box() -> None:
+    """Fingers closing along x (yaw 0): a tall point 9 cm out on the closing line lies 1.3 cm
+    inside the hand's half-length; one out at (0.2, 0.1) lies hypot(0.097, 0.068) outside
+    the corner; a point below the hand's bottom never counts."""
+    inside = np.array([[0.09, 0.0, 0.08]])
+    corner = np.array([[0.2, 0.1, 0.08]])
+    low = np.array([[0.09, 0.0, 0.012 + HAND_BOTTOM - 0.001]])
+    assert hand_clearance(0.0, GRIP, inside) == pytest.approx(0.09 - HAND_HALF_LENGTH)
+    expected = np.hypot(0.2 - HAND_HALF_LENGTH, 0.1 - HAND_HALF_WIDTH)
+    assert hand_clearance(0.0, GRIP, corner) == pytest.approx(expected)
+    assert hand_clearance(0.0, GRIP, low) == np.inf
+    # turned a quarter, the hand lies along y: the inside point is 9 cm across, 5.8 cm clear
+    assert hand_clearance(np.pi / 2, GRIP, inside) == pytest.approx(0.09 - HAND_HALF_WIDTH)
+
+
+def test_grasp_yaw_turns_the_least_that_clears() -> None:
+    """A tall point at (0.09, 0.03), 0.0949 m out at 0.3217 rad: the hand clears it by
+    CLEARANCE once r |sin(0.3217 - t)| >= HAND_HALF_WIDTH + CLEARANCE, i.e. t <= -0.137; the
+    33-turn grid over +-BOX_TURN (steps of 0.025) first clears at -0.15. Nothing near: the
+    narrow axis itself."""
+    point = np.array([[0.09, 0.03, 0.08]])
+    assert grasp_yaw(0.0, False, GRIP, point) == pytest.approx(-0.15)
+    assert hand_clearance(-0.125, GRIP, point) < CLEARANCE <= hand_clearance(-0.15, GRIP, point)
+    assert grasp_yaw(0.3, False, GRIP, np.array([[0.5, 0.5, 0.08]])) == pytest.approx(0.3)
+    # a round object may turn up to a quarter: a point on the line at 5 cm needs asin(0.84)
+    line = np.array([[0.05, 0.0, 0.08]])
+    turn = grasp_yaw(0.0, True, GRIP, line)
+    assert abs(turn) >= np.arcsin((HAND_HALF_WIDTH + CLEARANCE) / 0.05) > BOX_TURN
+    assert hand_clearance(turn, GRIP, line) >= CLEARANCE
+
+
+def test_first_act_plans_the_heading_clear_of_the_points() -> None:
+    """Given the other objects' points, the expert fixes its grasp heading on the first act
+    (grasp_yaw from the box's narrow axis) and turns the fingers toward it."""
+    box = Footprint(top=0.018, bottom=0.0, narrow=np.array([1.0, 0.0]))
+    expert = BasketExpert("cream_cheese_1")
+    points = OBJ + np.array([[0.09, 0.03, 0.07]])
+    action = expert.act(_obs(np.array([0.05, -0.10, 0.30])), box, points)
+    grip = np.array([OBJ[0], OBJ[1], 0.012])
+    assert expert.yaw == pytest.approx(grasp_yaw(0.0, False, grip, points))
+    now = finger_yaw(DOWN)  # fingers along -y: heading -pi/2
+    wanted = wrap_half(expert.yaw - now)
+    assert action[5] == pytest.approx(np.clip(expert.yaw_gain * wanted, -1, 1))

@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
@@ -241,24 +241,41 @@ def _target(task: Any) -> str:
     return next(name for name in interest if not name.startswith("basket"))
 
 
-def rollout(sim: Any, env: Any, episode: Any, expert: BasketExpert) -> dict[str, Any]:
+def rollout(
+    sim: Any,
+    env: Any,
+    episode: Any,
+    expert: BasketExpert,
+    record: Callable[[dict[str, np.ndarray], np.ndarray], None] | None = None,
+) -> dict[str, Any]:
+    """One episode of ``expert`` in ``sim`` (a LiberoSim: ``env.env`` is LIBERO's environment),
+    until LIBERO's success check holds or the horizon ends; ``record(obs, action)`` sees every
+    observation and the action taken from it."""
     obs = sim.reset(env, episode)
     expert.reset()
     for step in range(episode.horizon):
         raw = env.env.env
         points = obstacles(raw, expert.target) if step == 0 else None
         action = expert.act(obs, footprint(raw, expert.target), points)
+        if record is not None:
+            record(obs, action)
         obs = sim.step(env, action.astype(np.float64))
         if sim.success(env):
             return {**episode.label(), "success": True, "length": step + 1, "latencies_ms": []}
     return {**episode.label(), "success": False, "length": episode.horizon, "latencies_ms": []}
 
 
-def soft_reset(env: Any) -> None:
-    """Reset without rebuilding the model from XML (robosuite's ``hard_reset``): about 3 s
-    saved per episode. Every episode then sets a full sim state (an init state), so the
-    rebuild changes nothing the episode sees."""
-    env.env.env.hard_reset = False
+def soft_reset(control: Any) -> None:
+    """Make LIBERO's environment ``control`` reset without rebuilding the model from XML
+    (robosuite's ``hard_reset``): about 3 s saved per episode. A reset still samples the
+    objects' placement; an evaluation episode then sets a full sim state (an init state) on
+    top, so the rebuild changes nothing it sees."""
+    control.env.hard_reset = False
+
+
+# Bumped whenever the expert's behaviour changes: a measurement resumes only results of the
+# same version (each task file also records the commit it was measured at).
+EXPERT_VERSION = 2
 
 
 def task_file(out: Path, index: int) -> Path:
@@ -268,47 +285,51 @@ def task_file(out: Path, index: int) -> Path:
 
 def measure_task(suite: str, index: int, init_states: str, out: Path) -> dict[str, Any]:
     """The expert on task ``index``'s official init states (state only, no rendering),
-    written to ``task_file(out, index)``; read back instead when that file has the same init
-    states."""
+    written to ``task_file(out, index)`` after every episode. Episodes that file already
+    holds, measured by the same EXPERT_VERSION, are kept: a rerun resumes where one stopped."""
     from clients.libero.evaluate import LiberoSim, Observations, SuiteConfig
     from clients.libero.suite import HORIZONS
     from xil_cli.record import git_commit
 
     cfg = SuiteConfig(suite=suite, tasks=str(index), init_states=init_states)
     (task,) = cfg.task_list()
-    episodes = cfg.episode_list([task])
-    wanted = [e.init_state for e in episodes]
-    path = task_file(out, index)
-    if path.exists():
+    path, commit = task_file(out, index), git_commit()
+    done: dict[str, Any] = {
+        "task": index,
+        "expert_version": EXPERT_VERSION,
+        "git_commit": commit,
+        "seconds": 0.0,
+        "per_episode": [],
+    }
+    if path.exists() and json.loads(path.read_text()).get("expert_version") == EXPERT_VERSION:
         done = json.loads(path.read_text())
-        if [e["init_state"] for e in done["per_episode"]] == wanted:
-            print(f"task {index}: measured before ({path}), kept", flush=True)
-            return dict(done)
-    start = time.perf_counter()
+    measured = {e["init_state"]: e for e in done["per_episode"]}
+    todo = [e for e in cfg.episode_list([task]) if e.init_state not in measured]
+    wanted = [e.init_state for e in cfg.episode_list([task])]
+    done["per_episode"] = [measured[j] for j in wanted if j in measured]
+    if not todo:
+        print(f"task {index}: measured before ({path}), kept", flush=True)
+        return done
     sim = LiberoSim(suite, Observations((), (), ()), HORIZONS[suite])
     expert = BasketExpert(_target(task))
     env = sim.make(str(index))
-    soft_reset(env)
-    results = []
+    soft_reset(env.env)
+    path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        for episode in episodes:
-            results.append(rollout(sim, env, episode, expert))
+        for episode in todo:
+            start = time.perf_counter()
+            result = rollout(sim, env, episode, expert)
+            done["per_episode"].append({k: v for k, v in result.items() if k != "latencies_ms"})
+            done["seconds"] += time.perf_counter() - start
+            path.write_text(json.dumps(done, indent=2) + "\n")
             print(
                 f"task {index} init state {episode.init_state}: "
-                f"{'success' if results[-1]['success'] else 'failure'} "
-                f"({results[-1]['length']} steps)",
+                f"{'success' if result['success'] else 'failure'} ({result['length']} steps)",
                 flush=True,
             )
     finally:
         sim.close(env)
-    done = {
-        "task": index,
-        "git_commit": git_commit(),
-        "seconds": time.perf_counter() - start,
-        "per_episode": [{k: v for k, v in e.items() if k != "latencies_ms"} for e in results],
-    }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(done, indent=2) + "\n")
+    done["per_episode"].sort(key=lambda e: wanted.index(e["init_state"]))
     return done
 
 
