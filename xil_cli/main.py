@@ -12,6 +12,10 @@ from typing import Any
 
 
 def _demos(args: argparse.Namespace) -> int:
+    if args.suite:
+        return _demos_suite(args)
+    if args.episodes is None:
+        raise ValueError("xil demos: --episodes is required (or --suite with --episodes-per-task)")
     from clients.sim.env import EnvOptions
     from clients.sim.pointcloud import PointCloudConfig
     from training.demos import record_demos
@@ -196,18 +200,50 @@ def _finish_report(
 LIBERO_PYTHON = Path(__file__).resolve().parents[1] / ".venv-libero" / "bin" / "python"
 
 
-def _eval_suite(args: argparse.Namespace) -> int:
+def _in_libero_venv(args: argparse.Namespace) -> int | None:
+    """Where ``libero`` cannot be imported, the same command's exit status, run by the LIBERO
+    venv's python (``$XIL_LIBERO_PYTHON``, else .venv-libero); None: run it here."""
     import importlib.util
     import os
     import subprocess
 
-    if importlib.util.find_spec("libero") is None:
-        python = Path(os.environ.get("XIL_LIBERO_PYTHON", LIBERO_PYTHON))
-        if not python.exists():
-            raise ValueError(
-                f"LIBERO is not installed here and {python} does not exist: run `make libero`"
-            )
-        return subprocess.run([str(python), "-m", "xil_cli", *args.argv]).returncode
+    if importlib.util.find_spec("libero") is not None:
+        return None
+    python = Path(os.environ.get("XIL_LIBERO_PYTHON", LIBERO_PYTHON))
+    if not python.exists():
+        raise ValueError(
+            f"LIBERO is not installed here and {python} does not exist: run `make libero`"
+        )
+    return subprocess.run([str(python), "-m", "xil_cli", *args.argv]).returncode
+
+
+def _demos_suite(args: argparse.Namespace) -> int:
+    if (status := _in_libero_venv(args)) is not None:
+        return status
+    from clients.libero.demos import IMAGE_SIZE, record_suite_demos
+
+    summary = record_suite_demos(
+        args.suite,
+        args.tasks,
+        args.episodes_per_task,
+        args.out,
+        seed_start=args.seed_start,
+        images=not args.state_only,
+        # --image-size's default is the robosuite recorder's; LIBERO's datasets use 128
+        image_size=args.image_size if "--image-size" in " ".join(args.argv) else IMAGE_SIZE,
+        progress=not args.quiet,
+    )
+    print(
+        f"xil demos: attempted {summary.attempted}, kept {summary.kept} successful episodes "
+        f"({summary.total_steps} steps) in {summary.seconds:.1f} s -> {args.out}"
+    )
+    wanted = args.episodes_per_task * len(summary.per_task)
+    return 0 if summary.kept == wanted else 1
+
+
+def _eval_suite(args: argparse.Namespace) -> int:
+    if (status := _in_libero_venv(args)) is not None:
+        return status
     from clients.libero.evaluate import SuiteConfig, evaluate_suite, print_suite_summary
 
     cfg = SuiteConfig(
@@ -325,7 +361,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demos", help="record scripted demonstrations to HDF5")
     p.add_argument("--task", default="Lift")
-    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--episodes", type=int, help="robosuite: successful demos to keep")
+    p.add_argument(
+        "--suite",
+        default="",
+        help="a LIBERO suite (libero_object): demos in LIBERO's schema from seeded sampled "
+        "init states, both cameras at 128 px unless --image-size (runs in .venv-libero; "
+        "docs/libero.md)",
+    )
+    p.add_argument("--tasks", default="", help="--suite: task indices, e.g. 0-9 (default all)")
+    p.add_argument("--episodes-per-task", type=int, default=50, help="--suite: demos per task")
+    p.add_argument("--state-only", action="store_true", help="--suite: no camera images")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--seed-start", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=200)

@@ -303,13 +303,12 @@ def measure_task(suite: str, index: int, init_states: str, out: Path) -> dict[st
     }
     if path.exists() and json.loads(path.read_text()).get("expert_version") == EXPERT_VERSION:
         done = json.loads(path.read_text())
-    measured = {e["init_state"]: e for e in done["per_episode"]}
+    measured = {e["init_state"] for e in done["per_episode"]}
     todo = [e for e in cfg.episode_list([task]) if e.init_state not in measured]
     wanted = [e.init_state for e in cfg.episode_list([task])]
-    done["per_episode"] = [measured[j] for j in wanted if j in measured]
     if not todo:
         print(f"task {index}: measured before ({path}), kept", flush=True)
-        return done
+        return _only(done, wanted)
     sim = LiberoSim(suite, Observations((), (), ()), HORIZONS[suite])
     expert = BasketExpert(_target(task))
     env = sim.make(str(index))
@@ -329,8 +328,14 @@ def measure_task(suite: str, index: int, init_states: str, out: Path) -> dict[st
             )
     finally:
         sim.close(env)
-    done["per_episode"].sort(key=lambda e: wanted.index(e["init_state"]))
-    return done
+    return _only(done, wanted)
+
+
+def _only(done: dict[str, Any], init_states: list[int | None]) -> dict[str, Any]:
+    """A task's measurement restricted to ``init_states``, in their order (the task file
+    keeps every episode measured)."""
+    by_state = {e["init_state"]: e for e in done["per_episode"]}
+    return {**done, "per_episode": [by_state[j] for j in init_states if j in by_state]}
 
 
 def combine(suite: str, parts: list[dict[str, Any]]) -> dict[str, Any]:

@@ -1,0 +1,101 @@
+"""``xil demos --suite``: scripted LIBERO-Object demonstrations in LIBERO's HDF5 schema, from
+init states LIBERO's sampler draws for recorded seeds, never the official evaluation ones.
+
+The recording runs in the LIBERO venv (``make libero``; the main ``xil`` re-runs the command
+there): one real successful episode of libero_object task 0 with both cameras at 32 px. A
+second process in that venv reads the task's official init states and replays the recorded
+seed, independently of the recorder. The file is read back here with ``training.dataset``."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from clients.libero.demos import STATE_TOLERANCE, same_state
+from clients.sim.rendering import gl_unavailable_reason
+from training.dataset import DemoDataset
+
+ROOT = Path(__file__).resolve().parents[1]
+LIBERO_PYTHON = ROOT / ".venv-libero" / "bin" / "python"
+_NO_VENV = not (ROOT / ".venv-libero" / ".installed").exists()
+_VENV_REASON = f"{ROOT / '.venv-libero'} is not built: `make libero` builds it"
+_GL_REASON = gl_unavailable_reason()
+INSTRUCTION = "pick up the alphabet soup and place it in the basket"
+
+
+def test_same_state_ignores_time_and_nothing_else() -> None:
+    """Entry 0 of a flattened MuJoCo state is the time: a state equal but for it is the same;
+    one qpos off by twice the tolerance is not."""
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(3, 9))
+    state = states[1].copy()
+    state[0] += 5.0
+    assert same_state(state, states).tolist() == [False, True, False]
+    state[4] += 2 * STATE_TOLERANCE
+    assert not same_state(state, states).any()
+    with pytest.raises(ValueError, match="state has 8 entries, the others 9"):
+        same_state(state[:8], states)
+
+
+_REFERENCE = """
+import json, sys
+import numpy as np
+from clients.libero import suite as ls
+seed, out = int(sys.argv[1]), sys.argv[2]
+task = ls.task("libero_object", 0)
+env = ls.make_env(task, (), (), 10)
+env.seed(seed)
+env.reset()
+np.savez(out, official=task.init_states(), replay=env.get_sim_state())
+"""
+
+
+@pytest.mark.skipif(_NO_VENV, reason=_VENV_REASON)
+@pytest.mark.skipif(_GL_REASON is not None, reason=_GL_REASON or "")
+def test_demo_from_a_seeded_state_in_libero_schema(tmp_path: Path) -> None:
+    out = tmp_path / "demos.hdf5"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    done = subprocess.run(
+        [sys.executable, "-m", "xil_cli", "demos", "--suite", "libero_object", "--tasks", "0",
+         "--episodes-per-task", "1", "--image-size", "32", "--seed-start", "7",
+         "--out", str(out), "--quiet"],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "kept 1 successful episodes" in done.stdout
+
+    keys = ("robot0_eef_pos", "alphabet_soup_1_pos", "agentview_image", "robot0_eye_in_hand_image")
+    data = DemoDataset.load(out, keys, obs_history=1, chunk=4)
+    assert data.n_demos == 1 and set(data.instructions) == {INSTRUCTION}
+    assert data.obs["agentview_image"].shape[1:] == (32, 32, 3)
+    assert data.settings["image_size"] == {"agentview": [32, 32], "robot0_eye_in_hand": [32, 32]}
+    with h5py.File(out) as f:
+        assert json.loads(f["data"].attrs["problem_info"])["language_instruction"] == INSTRUCTION
+        demo = f["data/demo_0"]
+        seed, initial = int(demo.attrs["seed"]), np.asarray(demo.attrs["init_state"])
+        rewards, actions = np.asarray(demo["rewards"]), np.asarray(demo["actions"])
+    assert seed == 7  # task 0's first seed: --seed-start + 1000 * task
+    assert rewards[-1] == 1.0 and actions.shape == (len(rewards), 7)
+
+    reference = tmp_path / "reference.npz"
+    replay = subprocess.run(
+        [str(LIBERO_PYTHON), "-c", _REFERENCE, str(seed), str(reference)],
+        cwd=ROOT, env={**env, "MUJOCO_GL": "egl"}, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert replay.returncode == 0, replay.stderr
+    ref = np.load(reference)
+    # The recorded seed gives the recorded state again ...
+    np.testing.assert_allclose(ref["replay"][1:], initial[1:], atol=1e-9)
+    # ... and that state is none of the 50 official ones: every one differs somewhere by more
+    # than a millimetre (LIBERO's sampler scatters the objects by centimetres).
+    official = ref["official"]
+    assert official.shape == (50, len(initial))
+    gaps = np.abs(official[:, 1:] - initial[1:]).max(axis=1)
+    assert gaps.min() > 1e-3, gaps.min()
