@@ -283,10 +283,13 @@ def task_file(out: Path, index: int) -> Path:
     return out.with_name(f"{out.name}.task{index}.json")
 
 
-def measure_task(suite: str, index: int, init_states: str, out: Path) -> dict[str, Any]:
+def measure_task(
+    suite: str, index: int, init_states: str, out: Path, run: bool = True
+) -> dict[str, Any]:
     """The expert on task ``index``'s official init states (state only, no rendering),
     written to ``task_file(out, index)`` after every episode. Episodes that file already
-    holds, measured by the same EXPERT_VERSION, are kept: a rerun resumes where one stopped."""
+    holds, measured by the same EXPERT_VERSION, are kept: a rerun resumes where one stopped.
+    ``run=False``: only those already measured."""
     from clients.libero.evaluate import LiberoSim, Observations, SuiteConfig
     from clients.libero.suite import HORIZONS
     from xil_cli.record import git_commit
@@ -306,8 +309,8 @@ def measure_task(suite: str, index: int, init_states: str, out: Path) -> dict[st
     measured = {e["init_state"] for e in done["per_episode"]}
     todo = [e for e in cfg.episode_list([task]) if e.init_state not in measured]
     wanted = [e.init_state for e in cfg.episode_list([task])]
-    if not todo:
-        print(f"task {index}: measured before ({path}), kept", flush=True)
+    if not todo or not run:
+        print(f"task {index}: {len(measured)} episodes measured before ({path}), kept")
         return _only(done, wanted)
     sim = LiberoSim(suite, Observations((), (), ()), HORIZONS[suite])
     expert = BasketExpert(_target(task))
@@ -367,8 +370,9 @@ def table(report: dict[str, Any]) -> str:
     lines = [
         f"# Scripted expert on {report['suite']}: official init states",
         "",
-        f"`{report['command']}` (commit {report['git_commit']}); horizon {report['horizon']} "
-        "steps, LIBERO's success check.",
+        f"`{report['command']}` (expert measured at commit "
+        f"{', '.join(sorted(set(report['task_commits'].values())))}); horizon "
+        f"{report['horizon']} steps, LIBERO's success check, no cameras rendered.",
         "",
         *task_table(report, latency=False, average="**average over tasks**"),
     ]
@@ -389,19 +393,31 @@ def main(argv: list[str] | None = None) -> int:
         type=Path,
         required=True,
         help="writes OUT.json and OUT.md, and OUT.task<i>.json per task (kept: a rerun "
-        "measures only the tasks without one)",
+        "measures only the episodes they lack)",
+    )
+    parser.add_argument(
+        "--table-only",
+        action="store_true",
+        help="measure nothing: the table of what the task files hold (while a run goes on)",
     )
     args = parser.parse_args(argv)
     n = num_tasks(args.suite)
     indices = parse_ranges(args.tasks, n, "--tasks") if args.tasks else list(range(n))
     parts = []
     for index in indices:
-        parts.append(measure_task(args.suite, index, args.init_states, args.out))
+        part = measure_task(args.suite, index, args.init_states, args.out, not args.table_only)
+        if part["per_episode"]:
+            parts.append(part)
+        if not parts:
+            continue
         report = combine(args.suite, parts)
-        report["command"] = " ".join(["python -m clients.libero.expert", *(argv or sys.argv[1:])])
+        measuring = [a for a in (argv or sys.argv[1:]) if a != "--table-only"]
+        report["command"] = " ".join(["python -m clients.libero.expert", *measuring])
         report["git_commit"] = parts[-1]["git_commit"]
         args.out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
         args.out.with_suffix(".md").write_text(table(report))
+    if not parts:
+        raise SystemExit(f"no episodes measured yet for --tasks {args.tasks or 'all'}")
     print(table(report))
     return 0
 
