@@ -360,7 +360,10 @@ def combine(suite: str, parts: list[dict[str, Any]]) -> dict[str, Any]:
         "expert": "BasketExpert",
         "seconds": float(sum(p["seconds"] for p in parts)),
         "task_commits": {str(p["task"]): p["git_commit"] for p in parts},
-        "per_episode": [{k: v for k, v in e.items() if k != "latencies_ms"} for e in results],
+        "per_episode": [  # the task as an int, as in the evaluation's report
+            {**{k: v for k, v in e.items() if k != "latencies_ms"}, "task": int(e["task"])}
+            for e in results
+        ],
     }
 
 
