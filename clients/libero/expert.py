@@ -338,7 +338,8 @@ def _only(done: dict[str, Any], init_states: list[int | None]) -> dict[str, Any]
     """A task's measurement restricted to ``init_states``, in their order (the task file
     keeps every episode measured)."""
     by_state = {e["init_state"]: e for e in done["per_episode"]}
-    return {**done, "per_episode": [by_state[j] for j in init_states if j in by_state]}
+    episodes = [by_state[j] for j in init_states if j in by_state]
+    return {**done, "per_episode": episodes, "wanted": len(init_states)}
 
 
 def combine(suite: str, parts: list[dict[str, Any]]) -> dict[str, Any]:
@@ -360,6 +361,11 @@ def combine(suite: str, parts: list[dict[str, Any]]) -> dict[str, Any]:
         "expert": "BasketExpert",
         "seconds": float(sum(p["seconds"] for p in parts)),
         "task_commits": {str(p["task"]): p["git_commit"] for p in parts},
+        "incomplete": {  # task -> [measured, asked for]: a run still going on
+            str(p["task"]): [len(p["per_episode"]), p["wanted"]]
+            for p in parts
+            if len(p["per_episode"]) < p["wanted"]
+        },
         "per_episode": [  # the task as an int, as in the evaluation's report
             {**{k: v for k, v in e.items() if k != "latencies_ms"}, "task": int(e["task"])}
             for e in results
@@ -379,6 +385,9 @@ def table(report: dict[str, Any]) -> str:
         "",
         *task_table(report, latency=False, average="**average over tasks**"),
     ]
+    if report["incomplete"]:
+        partial = ", ".join(f"task {t}: {n} of {m}" for t, (n, m) in report["incomplete"].items())
+        lines += ["", f"Partial: init states measured so far ({partial}); the run resumes."]
     return "\n".join(lines) + "\n"
 
 
