@@ -44,7 +44,9 @@ PEERS_VENV = ROOT / ".venv-peers"
 PEER_SCRIPT = ROOT / "tests" / "peers" / "openpi_lift.py"
 TOKEN = "openpi-door-test-key"
 MAX_ELEMENTS = 64  # the server's max_tensor_elements here: the Lift model's keys have <= 4
-IDLE_S = 3.0
+# Long enough that a loaded machine never idles the openpi-client episode out between two of
+# its control steps (3 s did, in CI), short enough for the idle test to wait it out.
+IDLE_S = 15.0
 MAX_CONNECTIONS = 4
 SPEC = PolicySpec.model_validate(read_json(SHIPPED_MODEL / "config.json")["spec"])
 
