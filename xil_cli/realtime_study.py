@@ -199,10 +199,8 @@ def plot(stats: list[dict[str, Any]], cfg: StudyConfig) -> list[Path]:
 
 
 def default_strategies() -> tuple[str, ...]:
-    """Every strategy; rtc only where the client can send a prefix (the RTC server API)."""
-    from clients import client
-
-    return tuple(s for s in STRATEGIES if s != "rtc" or hasattr(client, "RtcPrefix"))
+    """Every strategy."""
+    return tuple(STRATEGIES)
 
 
 def study_from_args(args: Any, command: str) -> int:

@@ -23,8 +23,6 @@ from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
-from clients import client as client_module
-
 STRATEGIES = ("sync", "async", "ensemble", "bid", "rtc")
 LATENCY_MODES = ("measured", "injected")
 
@@ -67,11 +65,6 @@ class RealtimeOptions:
             raise ValueError(f"bid samples {self.bid_samples}: at least 1 expected")
         if self.rtc_horizon < 0:
             raise ValueError(f"rtc horizon {self.rtc_horizon} is negative")
-        if self.strategy == "rtc" and not hasattr(client_module, "RtcPrefix"):
-            raise ValueError(
-                "strategy rtc needs clients.client.RtcPrefix (the RTC server API of issue 12), "
-                "which this checkout does not have"
-            )
         if self.rtc_method not in ("guided", "hard"):
             raise ValueError(f"rtc method {self.rtc_method!r}: expected guided or hard")
 
