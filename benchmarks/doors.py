@@ -103,6 +103,31 @@ def doors() -> list[Door]:
 BASELINE = Door("predict", predict_door)
 
 
+def compare(calls: Mapping[str, Call], requests: int, warmup: int) -> dict[str, object]:
+    """Every call against the first one (the baseline), interleaved round by round, who
+    goes first alternating: each one's p50/p99 (ms), its p50 over the baseline's, and how
+    far its actions are from the baseline's for the same seed."""
+    names = list(calls)
+    base = names[0]
+    reference = calls[base](0)
+    result: dict[str, object] = {"requests": requests, "warmup": warmup}
+    for name in names[1:]:
+        diff = float(np.abs(calls[name](0) - reference).max())
+        result[f"{name}_max_abs_diff_vs_{base}"] = diff
+    times: dict[str, list[float]] = {}
+    for i in range(warmup + requests):
+        order = names if i % 2 == 0 else names[::-1]  # who goes first alternates
+        into = times if i >= warmup else {}
+        time_round({name: partial(calls[name], i) for name in order}, into)
+    base_p50 = percentiles(times[base])["p50"]
+    for name in names:
+        p = percentiles(times[name])
+        result[f"{name}_p50_ms"], result[f"{name}_p99_ms"] = p["p50"], p["p99"]
+        if name != base:
+            result[f"{name}_over_{base}_p50_ratio"] = round(p["p50"] / base_p50, 3)
+    return result
+
+
 def measure(
     target: str,
     model: str,
@@ -111,27 +136,9 @@ def measure(
     requests: int,
     warmup: int,
 ) -> dict[str, object]:
-    """Each door and Predict, interleaved round by round; their p50/p99 (ms), each door's
-    p50 over Predict's, and how far its actions are from Predict's for the same seed."""
+    """Each door against Predict (:func:`compare`), each door's client opened first."""
     calls = {d.name: d.connect(target, model, frame) for d in (BASELINE, *doors)}
-    reference = calls[BASELINE.name](0)
-    result: dict[str, object] = {"requests": requests, "warmup": warmup}
-    for door in doors:
-        diff = float(np.abs(calls[door.name](0) - reference).max())
-        result[f"{door.name}_max_abs_diff_vs_predict"] = diff
-    times: dict[str, list[float]] = {}
-    names = list(calls)
-    for i in range(warmup + requests):
-        order = names if i % 2 == 0 else names[::-1]  # who goes first alternates
-        into = times if i >= warmup else {}
-        time_round({name: partial(calls[name], i) for name in order}, into)
-    base = percentiles(times[BASELINE.name])
-    result[f"{BASELINE.name}_p50_ms"], result[f"{BASELINE.name}_p99_ms"] = base["p50"], base["p99"]
-    for door in doors:
-        p = percentiles(times[door.name])
-        result[f"{door.name}_p50_ms"], result[f"{door.name}_p99_ms"] = p["p50"], p["p99"]
-        result[f"{door.name}_over_predict_p50_ratio"] = round(p["p50"] / base["p50"], 3)
-    return result
+    return compare(calls, requests, warmup)
 
 
 def main() -> None:

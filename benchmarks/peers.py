@@ -23,19 +23,15 @@ import subprocess
 import sys
 import time
 import urllib.request
-from collections.abc import Callable
-from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import percentiles, start_server, stop_server, time_round, write_result
-from benchmarks.doors import free_port, openpi_door, predict_door
+from benchmarks.common import start_server, stop_server, write_result
+from benchmarks.doors import compare, free_port, openpi_door, predict_door
 from clients.client import PolicyClient
 from xil_server.runtime.engine import example_observations, load_engine
 from xil_server.serving.server import default_model_dir
-
-Call = Callable[[int], np.ndarray]
 
 
 def serve_openpi(model_dir: Path, port: int) -> None:
@@ -74,26 +70,6 @@ def start_openpi(model_dir: Path) -> tuple[subprocess.Popen[bytes], int]:
     raise RuntimeError("openpi's server did not start within 120 s")
 
 
-def measure(calls: dict[str, Call], requests: int, warmup: int) -> dict[str, object]:
-    reference = calls["openpi"](0)
-    result: dict[str, object] = {"requests": requests, "warmup": warmup}
-    for name, call in calls.items():
-        if name != "openpi":
-            result[f"{name}_max_abs_diff_vs_openpi"] = float(np.abs(call(0) - reference).max())
-    times: dict[str, list[float]] = {}
-    names = list(calls)
-    for i in range(warmup + requests):
-        order = names if i % 2 == 0 else names[::-1]
-        time_round({n: partial(calls[n], i) for n in order}, times if i >= warmup else {})
-    base = percentiles(times["openpi"])["p50"]
-    for name in names:
-        p = percentiles(times[name])
-        result[f"{name}_p50_ms"], result[f"{name}_p99_ms"] = p["p50"], p["p99"]
-        if name != "openpi":
-            result[f"{name}_over_openpi_p50_ratio"] = round(p["p50"] / base, 3)
-    return result
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--requests", type=int, default=300)
@@ -122,7 +98,7 @@ def main() -> None:
             "xil_predict": predict_door(target, model, frame),
             "xil_openpi_door": openpi_door(door_port, target, model, frame),
         }
-        result = {"model": model} | measure(calls, args.requests, args.warmup)
+        result = {"model": model} | compare(calls, args.requests, args.warmup)  # vs openpi
     finally:
         stop_server(xil)
         stop_server(peer)

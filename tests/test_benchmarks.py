@@ -65,10 +65,11 @@ def test_peers_alternate_and_compare_with_the_peer() -> None:
     """benchmarks.peers: every candidate's actions are compared with the peer's for seed 0,
     then the calls alternate round by round, who goes first flipping."""
     from benchmarks import peers
+    from benchmarks.doors import Call
 
     log: list[str] = []
 
-    def call(name: str, offset: float) -> peers.Call:
+    def call(name: str, offset: float) -> Call:
         def answer(seed: int) -> np.ndarray:
             log.append(name)
             return np.full((2, 3), seed + offset)
@@ -76,7 +77,7 @@ def test_peers_alternate_and_compare_with_the_peer() -> None:
         return answer
 
     calls = {"openpi": call("openpi", 0.0), "xil": call("xil", 0.5)}
-    result = peers.measure(calls, requests=2, warmup=1)
+    result = peers.compare(calls, requests=2, warmup=1)
     assert result["xil_max_abs_diff_vs_openpi"] == 0.5
     # the comparison, then warm-up and 2 measured rounds, alternating
     assert log == ["openpi", "xil", "openpi", "xil", "xil", "openpi", "openpi", "xil"]
