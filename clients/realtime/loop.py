@@ -61,9 +61,7 @@ class EpisodeServer:
 
     def chunk(self, obs: dict[str, np.ndarray], prefix: Any = None) -> np.ndarray:
         self.sent = True
-        # Without a prefix, the call as every non-RTC client makes it.
-        step = self.session.step
-        chunk = step(obs) if prefix is None else step(obs, prefix=prefix)
+        chunk = self.session.step(obs, prefix=prefix)
         assert chunk is not None
         return chunk.actions
 
