@@ -19,6 +19,8 @@ from typing import Any
 
 from clients.sim.experts.perturb import Perturbation
 
+IMAGE_SIZE = 84  # robosuite demos' camera size without --image-size (LIBERO's: 128)
+
 
 def _csv(text: str) -> tuple[str, ...]:
     return tuple(part.strip() for part in text.split(",") if part.strip())
@@ -36,6 +38,7 @@ def _record(args: argparse.Namespace, perturb: Perturbation | None) -> int:
     from clients.sim.pointcloud import PointCloudConfig
     from training.demos import record_demos
 
+    image_size = args.image_size or IMAGE_SIZE
     cloud = None
     if args.pointcloud:
         cloud = PointCloudConfig(
@@ -43,10 +46,10 @@ def _record(args: argparse.Namespace, perturb: Perturbation | None) -> int:
             cameras=_csv(args.pointcloud_cameras) or PointCloudConfig.cameras,
             rgb=args.pointcloud_rgb,
             sampling=args.pointcloud_sampling,
-            image_size=args.image_size,
+            image_size=image_size,
         )
     options = EnvOptions.create(
-        _csv(args.cameras), image_size=args.image_size, depth=args.depth, pointcloud=cloud
+        _csv(args.cameras), image_size=image_size, depth=args.depth, pointcloud=cloud
     )
     summary = record_demos(
         args.task,

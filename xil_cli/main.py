@@ -206,8 +206,7 @@ def _demos_suite(args: argparse.Namespace) -> int:
         args.out,
         seed_start=args.seed_start,
         images=not args.state_only,
-        # --image-size's default is the robosuite recorder's; LIBERO's datasets use 128
-        image_size=args.image_size if "--image-size" in " ".join(args.argv) else IMAGE_SIZE,
+        image_size=args.image_size or IMAGE_SIZE,
         progress=not args.quiet,
     )
     print(
@@ -385,7 +384,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="",
         help="record <camera>_image for these cameras, e.g. agentview,robot0_eye_in_hand",
     )
-    p.add_argument("--image-size", type=int, default=84, help="camera images are SIZE x SIZE")
+    p.add_argument(
+        "--image-size",
+        type=int,
+        default=None,
+        help="camera images are SIZE x SIZE (default 84; --suite: 128, as LIBERO's datasets)",
+    )
     p.add_argument("--depth", action="store_true", help="also <camera>_depth, in metres")
     p.add_argument(
         "--pointcloud", type=int, default=0, metavar="N", help="also a point cloud of N points"
