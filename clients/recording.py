@@ -58,7 +58,7 @@ def check_directory(options: Any, episodes: Any) -> None:
     any episode runs (a worker finding one would fail mid-evaluation)."""
     if not options.record:
         return
-    if getattr(options, "realtime", None) is not None:
+    if options.realtime is not None:
         # A replay resends frames on one synchronous session; a real-time episode's requests
         # (strategies, prefixes, in-flight chunks) are not what such a replay could repeat.
         raise ValueError(
