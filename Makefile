@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 PORT ?= 50051
 EPISODES ?= 20
 
-.PHONY: install libero peers demo test lint pytest proto bench clean
+.PHONY: install libero peers demo libero-demo test lint pytest proto bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -46,6 +46,14 @@ peers: $(PEERS_STAMP)
 
 demo: install
 	$(PY) scripts/demo.py --port $(PORT) --episodes $(EPISODES)
+
+# The shipped LIBERO-Object model on the official init states (all 50 per task: about 17 min
+# with 2 workers; INIT_STATES=0-4 for a 2-minute look).
+INIT_STATES ?= 0-49
+MODEL ?= models/libero-object-state-beso
+libero-demo: install libero
+	$(PY) scripts/demo.py --port $(PORT) --model $(MODEL) \
+		--suite libero_object --init-states $(INIT_STATES) --workers 2
 
 test: lint pytest
 

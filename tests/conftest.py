@@ -49,6 +49,7 @@ VISION_SPEC = SPEC.model_copy(
             ObservationSpec(name="agentview", shape=(32, 32, 3), dtype="uint8"),
             ObservationSpec(name="wrist", shape=(32, 32, 3), dtype="uint8"),
             ObservationSpec(name="pointcloud", shape=(64, 6)),
+            ObservationSpec(name="objects", shape=(3 * 4,)),  # 3 slots of 4, for state_slots
         )
     }
 )
@@ -75,6 +76,10 @@ ENCODER_EXAMPLES: dict[str, dict[str, object]] = {
 # a language encoder beside it.
 ENCODER_CASES: dict[str, list[dict[str, object]]] = {
     **{name: [example] for name, example in ENCODER_EXAMPLES.items()},
+    "state_slots": [
+        {"type": "state", "keys": ["objects"], "hidden_dim": 32, "slot_width": 4},
+        ENCODER_EXAMPLES["state"],
+    ],
     "resnet_film": [
         {**ENCODER_EXAMPLES["resnet"], "film": True, "shared": True},
         ENCODER_EXAMPLES["task_embedding"],

@@ -1,10 +1,13 @@
-"""``xil demos --suite``: scripted LIBERO-Object demonstrations in LIBERO's HDF5 schema, from
-init states LIBERO's sampler draws for recorded seeds, never the official evaluation ones.
+"""``xil demos --suite``: scripted LIBERO-Object and LIBERO-Spatial demonstrations in LIBERO's
+HDF5 schema, from init states LIBERO's sampler draws for recorded seeds, never the official
+evaluation ones.
 
 The recording runs in the LIBERO venv (``make libero``; the main ``xil`` re-runs the command
 there): one real successful episode of libero_object task 0 with both cameras at 32 px. A
 second process in that venv reads the task's official init states and replays the recorded
-seed, independently of the recorder. The file is read back here with ``training.dataset``."""
+seed, independently of the recorder. The file is read back here with ``training.dataset``.
+Then one real state-only episode of libero_spatial task 4, the bowl in the cabinet's drawer,
+which must end with the bowl on the plate."""
 
 from __future__ import annotations
 
@@ -50,10 +53,12 @@ import numpy as np
 from clients.libero import suite as ls
 seed, out = int(sys.argv[1]), sys.argv[2]
 task = ls.task("libero_object", 0)
-env = ls.make_env(task, (), (), 10)
-env.seed(seed)
-env.reset()
-np.savez(out, official=task.init_states(), replay=env.get_sim_state())
+def start(noise):
+    env = ls.make_env(task, (), (), 10, noise)
+    env.seed(seed)
+    env.reset()
+    return env.get_sim_state()
+np.savez(out, official=task.init_states(), replay=start(ls.ROBOT_INIT_NOISE), home=start(0.0))
 """
 
 
@@ -93,9 +98,51 @@ def test_demo_from_a_seeded_state_in_libero_schema(tmp_path: Path) -> None:
     ref = np.load(reference)
     # The recorded seed gives the recorded state again ...
     np.testing.assert_allclose(ref["replay"][1:], initial[1:], atol=1e-9)
+    # The arm does not start at its home pose (qpos 1..7 of the flattened state are its
+    # joints): it is drawn around it with a spread like the official states' (0.02 rad sd).
+    offsets = initial[1:8] - ref["home"][1:8]
+    assert 1e-3 < np.abs(offsets).max() < 0.1, offsets
+    assert np.abs(ref["official"][:, 1:8] - ref["home"][1:8]).max() > 1e-3  # theirs too
     # ... and that state is none of the 50 official ones: every one differs somewhere by more
     # than a millimetre (LIBERO's sampler scatters the objects by centimetres).
     official = ref["official"]
     assert official.shape == (50, len(initial))
     gaps = np.abs(official[:, 1:] - initial[1:]).max(axis=1)
     assert gaps.min() > 1e-3, gaps.min()
+
+
+SPATIAL = "pick up the black bowl in the top drawer of the wooden cabinet and place it on the plate"
+
+
+@pytest.mark.skipif(_NO_VENV, reason=_VENV_REASON)
+def test_spatial_demo_takes_the_bowl_from_the_drawer_to_the_plate(tmp_path: Path) -> None:
+    """LIBERO's own success check ended the episode (reward 1 on its last step), and the
+    recorded observations agree: the bowl rose out of the drawer above the cabinet's top
+    (1.13 m) and ended on the plate, centres within 3 cm, as LIBERO's On() wants."""
+    out = tmp_path / "spatial.hdf5"
+    done = subprocess.run(
+        [sys.executable, "-m", "xil_cli", "demos", "--suite", "libero_spatial", "--tasks", "4",
+         "--episodes-per-task", "1", "--state-only", "--seed-start", "7", "--out", str(out),
+         "--quiet"],
+        cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True,
+        timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "kept 1 successful episodes" in done.stdout
+    keys = ("robot0_eef_pos", "akita_black_bowl_1_pos", "plate_1_pos")
+    data = DemoDataset.load(out, keys, obs_history=1, chunk=4)
+    assert data.n_demos == 1 and set(data.instructions) == {SPATIAL}
+    with h5py.File(out) as f:
+        assert f["data"].attrs["suite"] == "libero_spatial"
+        demo = f["data/demo_0"]
+        # task 4's seeds start at --seed-start + 1000 * 4; a failed attempt moves to the next
+        assert int(demo.attrs["task"]) == 4 and 4007 <= int(demo.attrs["seed"]) < 4007 + 12
+        bowl, plate = (
+            np.asarray(demo["obs/akita_black_bowl_1_pos"]),
+            np.asarray(demo["obs/plate_1_pos"]),
+        )
+        rewards = np.asarray(demo["rewards"])
+    assert rewards[-1] == 1.0 and rewards[:-1].sum() == 0
+    assert bowl[0, 2] > 1.0  # in the top drawer, above the table's 0.90
+    assert bowl[:, 2].max() > 1.15  # lifted clear of the cabinet
+    assert np.linalg.norm(bowl[-1, :2] - plate[-1, :2]) < 0.03

@@ -101,6 +101,12 @@ def recorded(target: str, tmp_path_factory: pytest.TempPathFactory) -> tuple[Pat
     return out, _eval(target, "shipped", out, "--episodes", "2", "--workers", "2")
 
 
+# The two workers' sessions of ``recorded`` run at the same time on the server, and a
+# prediction computed beside another one can round differently in its last bit (6e-8 seen on
+# frame 0, where both sessions start together) from the same prediction replayed alone.
+REPLAY_ATOL = "1e-6"
+
+
 def _messages(path: Path) -> list[Any]:
     with path.open("rb") as f:
         return list(msgpack_arrays.unpack_stream(f))
@@ -218,10 +224,11 @@ def test_replay_serves_the_recorded_actions(
     out, report = recorded
     for episode in report["per_episode"]:
         path = out / f"Lift-seed{episode['seed']}.xilrec"
-        assert main(["replay", str(path), "--server", target]) == 0
+        assert main(["replay", str(path), "--server", target, "--atol", REPLAY_ATOL]) == 0
         text = capsys.readouterr().out
         chunks = len(recording.read(path).frames)
-        assert f"identical: all {chunks} chunks match the recording (max abs difference 0" in text
+        assert f"identical: all {chunks} chunks match the recording (max abs difference " in text
+        assert f"tolerance {float(REPLAY_ATOL):g})" in text
 
 
 def test_replay_resends_the_predict_false_frames(
@@ -265,7 +272,7 @@ def test_replay_names_the_first_differing_frame(
     messages = _messages(path)
     messages[frames]["chunk"] = messages[frames]["chunk"] + np.float32(0.25)
     edited = _write(tmp_path / "edited.xilrec", messages)
-    assert main(["replay", str(edited), "--server", target]) == 1
+    assert main(["replay", str(edited), "--server", target, "--atol", REPLAY_ATOL]) == 1
     text = capsys.readouterr().out
     assert f"the first at frame {frames - 1} (max abs difference 0.25)" in text
     assert f"different: 1 of {frames} chunks" in text

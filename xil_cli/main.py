@@ -1,16 +1,18 @@
 """``xil demos | train | export | serve | eval | replay | record | info | sweep | sweep-table |
-realtime-study | steps-study``."""
+libero-table | realtime-study | steps-study``."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import logging
+import shlex
 import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from xil_cli.libero_table import add_flags as add_libero_table_flags
 from xil_cli.realtime import add_realtime_flags, add_study_flags, realtime_options
 from xil_cli.steps_study import add_flags as add_steps_flags
 
@@ -288,6 +290,12 @@ def _sweep_table(args: argparse.Namespace) -> int:
     return 0
 
 
+def _libero_table(args: argparse.Namespace) -> int:
+    from xil_cli.libero_table import run
+
+    return run(args, _command_line(args))
+
+
 def _sweep_plot(out: Path, cells: list[dict[str, Any]]) -> Path:
     """OUT.png: each row of the table (cells pooled over training seeds) with its pooled
     success rate and 95 % Wilson interval."""
@@ -351,8 +359,8 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _command_line(args: argparse.Namespace) -> str:
-    """How this command was run, for the records it writes."""
-    return " ".join(["xil", *args.argv])
+    """How this command was run, for the records it writes (quoted as a shell would need)."""
+    return shlex.join(["xil", *args.argv])
 
 
 def add_set(p: argparse.ArgumentParser, help: str) -> None:
@@ -383,7 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--suite",
         default="",
-        help="a LIBERO suite (libero_object): demos in LIBERO's schema from seeded sampled "
+        help="a LIBERO suite with a scripted expert (libero_object, libero_spatial): demos in LIBERO's schema from seeded sampled "
         "init states, both cameras at 128 px unless --image-size (runs in .venv-libero; "
         "docs/libero.md)",
     )
@@ -600,6 +608,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="a grid the study meant to run (repeatable): its cells without a result are listed",
     )
     p.set_defaults(func=_sweep_table)
+
+    p = sub.add_parser("libero-table", help="the LIBERO results page from suite reports")
+    add_libero_table_flags(p)
+    p.set_defaults(func=_libero_table)
 
     p = sub.add_parser(
         "realtime-study", help="success and completion time against latency, every strategy"

@@ -39,17 +39,25 @@ def git_commit() -> str | None:
 
 
 def evaluation_record(report: dict[str, Any], report_path: str) -> dict[str, Any]:
-    """The record of one evaluation, from its report (``clients.sim.evaluate.evaluate``'s
-    dict) and the path the record cites it by (as given, relative to where the command ran)."""
+    """The record of one evaluation, from its report (``clients.sim.evaluate.evaluate``'s or
+    ``clients.libero.evaluate.evaluate_suite``'s dict) and the path the record cites it by (as given, relative to where the command ran)."""
     cfg = report["config"]
     return {
         "report": report_path,
         "report_sha256": hashlib.sha256(Path(report_path).read_bytes()).hexdigest(),
         "command": report.get("command"),
         "git_commit": report.get("git_commit"),
-        "task": cfg["task"],
+        # a LIBERO report (xil eval --suite) names its suite, tasks and init states instead
+        **(
+            {"task": cfg["task"], "seed_start": cfg["seed_start"]}
+            if "suite" not in report
+            else {
+                "suite": report["suite"],
+                "tasks": cfg["tasks"],
+                "init_states": cfg["init_states"],
+            }
+        ),
         "episodes": report["episodes"],
-        "seed_start": cfg["seed_start"],
         "successes": report["successes"],
         "success_rate": report["success_rate"],
         "success_ci95": report["success_ci95"],

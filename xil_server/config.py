@@ -49,13 +49,22 @@ class PolicySpec(Strict):
 
 
 class StateEncoderConfig(Strict):
-    """Low-dim state: the listed keys are concatenated per frame -> MLP -> one token per frame."""
+    """Low-dim state: the listed keys are concatenated per frame -> MLP -> one token per frame;
+    with ``slot_width``, one token per slot per frame instead."""
 
     type: Literal["state"] = "state"
     keys: tuple[str, ...] = Field(min_length=1)
     hidden_dim: int = Field(256, gt=0)
     n_layers: int = Field(2, ge=1)
     dropout: float = Field(0.0, ge=0.0, lt=1.0)
+    slot_width: int | None = Field(
+        None,
+        gt=0,
+        description="the concatenated vector is equal slots of this width (e.g. LIBERO's "
+        "object-slots, 8 per object): one MLP shared by the slots plus a learned embedding of "
+        "each slot's index, a token per slot, so attention can pick the slot an instruction "
+        "names; None: one token for the whole vector",
+    )
 
 
 class ResNetEncoderConfig(Strict):

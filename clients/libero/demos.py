@@ -2,11 +2,12 @@
 
 Every episode starts from an init state that LIBERO's own placement sampler draws: the
 environment is seeded (``env.seed(seed)`` seeds numpy's global generator, which robosuite's
-placement samplers draw from) and reset. The seed and the resulting flattened MuJoCo state
+placement samplers draw from) and reset, the arm's joints drawn around its home pose as the
+official init states have them (``ls.ROBOT_INIT_NOISE``). The seed and the resulting flattened MuJoCo state
 are recorded per demo. A sampled state that matches one of the task's official evaluation
 init states (``same_state``) is refused, so demos never start where the benchmark
 evaluates. Then, as in an evaluation, ``SETTLE_STEPS`` zero actions let the objects settle,
-and the expert (``clients.libero.expert.BasketExpert``) runs until LIBERO's success check
+and the suite's expert (``clients.libero.expert.expert_for``) runs until LIBERO's success check
 holds. Only successful episodes are kept.
 
 Layout written (``training.demos.write_demo`` per demo, plus LIBERO's attributes)::
@@ -21,7 +22,7 @@ Layout written (``training.demos.write_demo`` per demo, plus LIBERO's attributes
                               language_instruction, init_state (the flattened MuJoCo state
                               the seed's reset gave, before settling)
     data/demo_<i>/obs/<key>   every low-dim observation (proprio, every object's pose,
-                              object-state), row t before action t
+                              object-state, object-slots), row t before action t
     data/demo_<i>/obs/<camera>_image   (T, H, W, 3) uint8, upright (unless state only)
     data/demo_<i>/actions     (T, 7) float32 OSC_POSE deltas + gripper
     data/demo_<i>/rewards, dones, states   (T,), (T,), (T, S): LIBERO's 0/1 reward,
@@ -41,7 +42,7 @@ import numpy as np
 
 from clients.libero import suite as ls
 from clients.libero.evaluate import LiberoSim, Observations, SuiteConfig, _TaskEnv
-from clients.libero.expert import BasketExpert, _target, rollout, soft_reset
+from clients.libero.expert import SETUPS, PickPlaceExpert, expert_for, rollout, soft_reset
 from clients.sim.runner import Episode as RunEpisode
 from training.demos import Episode, atomic_path, is_low_dim, write_demo
 
@@ -78,9 +79,9 @@ class SeededSim(LiberoSim):
     def make(self, task: str) -> SeededEnv:
         spec = ls.task(self.suite, int(task))
         obs = self.observations
-        env = ls.make_env(spec, obs.cameras, obs.sizes, self.horizon)
+        env = ls.make_env(spec, obs.cameras, obs.sizes, self.horizon, ls.ROBOT_INIT_NOISE)
         soft_reset(env)
-        return SeededEnv(env, spec.init_states())
+        return SeededEnv(env, spec.init_states(), spec.objects)
 
     def reset(self, env: _TaskEnv, episode: RunEpisode) -> dict[str, np.ndarray]:
         assert isinstance(env, SeededEnv)
@@ -96,7 +97,7 @@ class SeededSim(LiberoSim):
         obs: dict[str, Any] = {}
         for _ in range(ls.SETTLE_STEPS):
             obs = env.env.step(np.zeros(ls.ACTION_DIM))[0]
-        return ls.upright(obs)
+        return self.first(env, obs)
 
 
 @dataclass
@@ -109,7 +110,7 @@ class SuiteDemoSummary:
 
 
 def record_episode(
-    sim: SeededSim, env: SeededEnv, episode: RunEpisode, expert: BasketExpert, images: bool
+    sim: SeededSim, env: SeededEnv, episode: RunEpisode, expert: PickPlaceExpert, images: bool
 ) -> tuple[Episode, dict[str, Any]]:
     """One expert episode from ``episode.seed``'s sampled state, every frame recorded."""
     demo = Episode(seed=episode.seed, obs={}, actions=[], rewards=[], states=[])
@@ -142,8 +143,8 @@ def record_suite_demos(
 ) -> SuiteDemoSummary:
     """``episodes_per_task`` successful expert demos per task of ``tasks`` ("0-9"; "" all),
     written to ``out``; at most ``2 * episodes_per_task + 10`` attempts per task."""
-    if suite != "libero_object":
-        raise ValueError(f"no scripted expert for {suite!r}; available: libero_object")
+    if suite not in SETUPS:
+        raise ValueError(f"no scripted expert for {suite!r}; available: {', '.join(SETUPS)}")
     if episodes_per_task < 1:
         raise ValueError(f"--episodes-per-task must be at least 1, not {episodes_per_task}")
     start = time.perf_counter()
@@ -157,7 +158,7 @@ def record_suite_demos(
         data = f.create_group("data")
         for task in chosen:
             counts = summary.per_task.setdefault(task.index, {"attempted": 0, "kept": 0})
-            expert = BasketExpert(_target(task))
+            expert = expert_for(suite, task)
             env = sim.make(str(task.index))
             try:
                 while counts["kept"] < episodes_per_task and counts["attempted"] < max_attempts:
@@ -231,7 +232,7 @@ def _file_attrs(
         }
     )
     data.attrs["suite"] = suite
-    data.attrs["expert"] = "BasketExpert"
+    data.attrs["expert"] = "PickPlaceExpert"
     data.attrs["attempted"] = summary.attempted
     data.attrs["kept"] = summary.kept
     data.attrs["total"] = summary.total_steps

@@ -123,6 +123,8 @@ def observations_for(info: Any, suite: str, tasks: list[ls.Task]) -> Observation
 class _TaskEnv:
     env: Any
     states: np.ndarray  # the task's official init states
+    objects: tuple[str, ...] = ()  # the task's movable objects (ls.Task.objects)
+    slots: tuple[str | None, ...] = ()  # who fills each ``object-slots`` slot this episode
 
 
 @dataclass(frozen=True)
@@ -139,7 +141,7 @@ class LiberoSim:
         obs = self.observations
         env = ls.make_env(spec, obs.cameras, obs.sizes, self.horizon)
         env.seed(0)  # as LIBERO's evaluation does; the init state fixes the scene anyway
-        return _TaskEnv(env, spec.init_states())
+        return _TaskEnv(env, spec.init_states(), spec.objects)
 
     def reset(self, env: _TaskEnv, episode: Episode) -> dict[str, np.ndarray]:
         assert episode.init_state is not None
@@ -147,10 +149,21 @@ class LiberoSim:
         obs = env.env.set_init_state(env.states[episode.init_state])
         for _ in range(ls.SETTLE_STEPS):
             obs = env.env.step(np.zeros(ls.ACTION_DIM))[0]
-        return ls.upright(obs)
+        return self.first(env, obs)
+
+    def first(self, env: _TaskEnv, obs: dict[str, Any]) -> dict[str, np.ndarray]:
+        """The episode's first observation; it fixes who fills each object slot."""
+        env.slots = ls.slot_instances(ls.object_layout(self.suite), env.objects, obs)
+        return self.observe(env, obs)
+
+    def observe(self, env: _TaskEnv, obs: dict[str, Any]) -> dict[str, np.ndarray]:
+        """LIBERO's observation as the client sends it: upright images, plus ``object-slots``."""
+        out = ls.upright(obs)
+        out[ls.OBJECT_SLOTS] = ls.object_slots(env.slots, obs)
+        return out
 
     def step(self, env: _TaskEnv, action: np.ndarray) -> dict[str, np.ndarray]:
-        return ls.upright(env.env.step(action)[0])
+        return self.observe(env, env.env.step(action)[0])
 
     def success(self, env: _TaskEnv) -> bool:
         return bool(env.env.check_success())
