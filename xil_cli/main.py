@@ -391,8 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--suite",
         default="",
-        help="a LIBERO suite with a scripted expert (libero_object, libero_spatial): demos in LIBERO's schema from seeded sampled "
-        "init states, both cameras at 128 px unless --image-size (runs in .venv-libero; "
+        help="a LIBERO suite with a scripted expert (libero_object, libero_spatial): demos in "
+        "LIBERO's schema from seeded sampled init states, both cameras at 128 px unless --image-size (runs in .venv-libero; "
         "docs/libero.md)",
     )
     p.add_argument("--tasks", default="", help="--suite: task indices, e.g. 0-9 (default all)")

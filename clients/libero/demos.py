@@ -3,8 +3,8 @@
 Every episode starts from an init state that LIBERO's own placement sampler draws: the
 environment is seeded (``env.seed(seed)`` seeds numpy's global generator, which robosuite's
 placement samplers draw from) and reset, the arm's joints drawn around its home pose as the
-official init states have them (``ls.ROBOT_INIT_NOISE``). The seed and the resulting flattened MuJoCo state
-are recorded per demo. A sampled state that matches one of the task's official evaluation
+official init states have them (``ls.ROBOT_INIT_NOISE``). The seed and the resulting flattened
+MuJoCo state are recorded per demo. A sampled state that matches one of the task's official evaluation
 init states (``same_state``) is refused, so demos never start where the benchmark
 evaluates. Then, as in an evaluation, ``SETTLE_STEPS`` zero actions let the objects settle,
 and the suite's expert (``clients.libero.expert.expert_for``) runs until LIBERO's success check
@@ -77,9 +77,7 @@ class SeededSim(LiberoSim):
     """LiberoSim, but an episode starts from the state LIBERO's sampler draws for its seed."""
 
     def make(self, task: str) -> SeededEnv:
-        spec = ls.task(self.suite, int(task))
-        obs = self.observations
-        env = ls.make_env(spec, obs.cameras, obs.sizes, self.horizon, ls.ROBOT_INIT_NOISE)
+        env, spec = self.build(task)
         soft_reset(env)
         return SeededEnv(env, spec.init_states(), spec.objects)
 
@@ -151,7 +149,7 @@ def record_suite_demos(
     chosen = SuiteConfig(suite=suite, tasks=tasks).task_list()
     cameras = ls.CAMERAS if images else ()
     observations = Observations((), cameras, tuple((image_size, image_size) for _ in cameras))
-    sim = SeededSim(suite, observations, ls.HORIZONS[suite])
+    sim = SeededSim(suite, observations, ls.HORIZONS[suite], ls.ROBOT_INIT_NOISE)
     max_attempts = min(2 * episodes_per_task + 10, SEEDS_PER_TASK)
     summary = SuiteDemoSummary()
     with atomic_path(Path(out)) as tmp, h5py.File(tmp, "w") as f:

@@ -135,11 +135,16 @@ class LiberoSim:
     suite: str
     observations: Observations
     horizon: int
+    robot_noise: float = 0.0  # ls.make_env's; 0 here: an official init state sets the arm
 
-    def make(self, task: str) -> _TaskEnv:
+    def build(self, task: str) -> tuple[Any, ls.Task]:
+        """Task ``task``'s LIBERO environment, rendering what ``observations`` asks for."""
         spec = ls.task(self.suite, int(task))
         obs = self.observations
-        env = ls.make_env(spec, obs.cameras, obs.sizes, self.horizon)
+        return ls.make_env(spec, obs.cameras, obs.sizes, self.horizon, self.robot_noise), spec
+
+    def make(self, task: str) -> _TaskEnv:
+        env, spec = self.build(task)
         env.seed(0)  # as LIBERO's evaluation does; the init state fixes the scene anyway
         return _TaskEnv(env, spec.init_states(), spec.objects)
 
