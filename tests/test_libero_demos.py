@@ -16,6 +16,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
@@ -51,8 +52,8 @@ _REFERENCE = """
 import json, sys
 import numpy as np
 from clients.libero import suite as ls
-seed, out = int(sys.argv[1]), sys.argv[2]
-task = ls.task("libero_object", 0)
+suite, index, seed, out = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+task = ls.task(suite, index)
 def start(noise):
     env = ls.make_env(task, (), (), 10, noise)
     env.seed(seed)
@@ -60,6 +61,19 @@ def start(noise):
     return env.get_sim_state()
 np.savez(out, official=task.init_states(), replay=start(ls.ROBOT_INIT_NOISE), home=start(0.0))
 """
+
+
+def _reference(suite: str, task: int, seed: int, tmp_path: Path) -> Any:
+    """A second process in the LIBERO venv: a fresh environment of the task, seeded and
+    reset once: the state the seed gives; also the official states and the home-pose start."""
+    out = tmp_path / f"reference-{suite}-{task}.npz"
+    replay = subprocess.run(
+        [str(LIBERO_PYTHON), "-c", _REFERENCE, suite, str(task), str(seed), str(out)],
+        cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl"},
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert replay.returncode == 0, replay.stderr
+    return np.load(out)
 
 
 @pytest.mark.skipif(_NO_VENV, reason=_VENV_REASON)
@@ -89,13 +103,7 @@ def test_demo_from_a_seeded_state_in_libero_schema(tmp_path: Path) -> None:
     assert seed == 7  # task 0's first seed: --seed-start + 1000 * task
     assert rewards[-1] == 1.0 and actions.shape == (len(rewards), 7)
 
-    reference = tmp_path / "reference.npz"
-    replay = subprocess.run(
-        [str(LIBERO_PYTHON), "-c", _REFERENCE, str(seed), str(reference)],
-        cwd=ROOT, env={**env, "MUJOCO_GL": "egl"}, capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert replay.returncode == 0, replay.stderr
-    ref = np.load(reference)
+    ref = _reference("libero_object", 0, seed, tmp_path)
     # The recorded seed gives the recorded state again ...
     np.testing.assert_allclose(ref["replay"][1:], initial[1:], atol=1e-9)
     # The arm does not start at its home pose (qpos 1..7 of the flattened state are its
@@ -136,7 +144,8 @@ def test_spatial_demo_takes_the_bowl_from_the_drawer_to_the_plate(tmp_path: Path
         assert f["data"].attrs["suite"] == "libero_spatial"
         demo = f["data/demo_0"]
         # task 4's seeds start at --seed-start + 1000 * 4; a failed attempt moves to the next
-        assert int(demo.attrs["task"]) == 4 and 4007 <= int(demo.attrs["seed"]) < 4007 + 12
+        seed, initial = int(demo.attrs["seed"]), np.asarray(demo.attrs["init_state"])
+        assert int(demo.attrs["task"]) == 4 and 4007 <= seed < 4007 + 12
         bowl, plate = (
             np.asarray(demo["obs/akita_black_bowl_1_pos"]),
             np.asarray(demo["obs/plate_1_pos"]),
@@ -146,3 +155,11 @@ def test_spatial_demo_takes_the_bowl_from_the_drawer_to_the_plate(tmp_path: Path
     assert bowl[0, 2] > 1.0  # in the top drawer, above the table's 0.90
     assert bowl[:, 2].max() > 1.15  # lifted clear of the cabinet
     assert np.linalg.norm(bowl[-1, :2] - plate[-1, :2]) < 0.03
+    # The bowl's drawer is a fixture. A reset that skips the rebuild samples the fixtures anew
+    # without moving them, which started this bowl 0.9 m above its drawer (and task 7's "on
+    # the stove" 41 cm from the stove). With the rebuild, the recorded start is one a fresh
+    # environment gives for the seed up to the placement's own spread: not to the bit, since
+    # a rebuilding reset also depends on the placement before it, which the recorder's earlier
+    # attempts drew.
+    fresh = _reference("libero_spatial", 4, seed, tmp_path)["replay"]
+    np.testing.assert_allclose(fresh[1:], initial[1:], atol=0.05)

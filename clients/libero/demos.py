@@ -4,7 +4,10 @@ Every episode starts from an init state that LIBERO's own placement sampler draw
 environment is seeded (``env.seed(seed)`` seeds numpy's global generator, which robosuite's
 placement samplers draw from) and reset, the arm's joints drawn around its home pose as the
 official init states have them (``ls.ROBOT_INIT_NOISE``). The seed and the resulting flattened
-MuJoCo state are recorded per demo. A sampled state that matches one of the task's official evaluation
+MuJoCo state are recorded per demo. In a scene with fixtures (LIBERO-Spatial's cabinet and
+stove) every reset rebuilds the model, which places them; such a reset also depends on the
+placement before it, so there the seed gives the recorded state again only up to the
+placement's spread, and the recorded state is the exact record. A sampled state that matches one of the task's official evaluation
 init states (``same_state``) is refused, so demos never start where the benchmark
 evaluates. Then, as in an evaluation, ``SETTLE_STEPS`` zero actions let the objects settle,
 and the suite's expert (``clients.libero.expert.expert_for``) runs until LIBERO's success check
@@ -78,7 +81,13 @@ class SeededSim(LiberoSim):
 
     def make(self, task: str) -> SeededEnv:
         env, spec = self.build(task)
-        soft_reset(env)
+        if not env.env.fixtures_dict:
+            # A reset without the rebuild samples the fixtures' placement anew but cannot move
+            # them (their bodies are static, placed when the model is built), so an object
+            # placed relative to a fixture lands off it: libero_spatial task 7's bowl "on the
+            # stove" started 41 cm from the stove. Only scenes without fixtures (LIBERO-Object's)
+            # skip the rebuild.
+            soft_reset(env)
         return SeededEnv(env, spec.init_states(), spec.objects)
 
     def reset(self, env: _TaskEnv, episode: RunEpisode) -> dict[str, np.ndarray]:
