@@ -47,8 +47,8 @@ peers: $(PEERS_STAMP)
 demo: install
 	$(PY) scripts/demo.py --port $(PORT) --episodes $(EPISODES)
 
-# The shipped LIBERO-Object model on the official init states (all 50 per task: about 17 min
-# with 2 workers; INIT_STATES=0-4 for a 2-minute look).
+# The shipped LIBERO-Object model on the official init states (all 50 per task: about 27 min
+# with 2 workers; INIT_STATES=0-4 for a 3-minute look).
 INIT_STATES ?= 0-49
 MODEL ?= models/libero-object-state-beso
 libero-demo: install libero

@@ -1,9 +1,12 @@
 """``xil libero-table``: the LIBERO results page, from the committed expert report and a
-report that leaves tasks out; refusals name what was wrong."""
+report that leaves tasks out; refusals name what was wrong; the committed page is what its
+own command writes from the committed reports."""
 
 from __future__ import annotations
 
 import json
+import re
+import shlex
 from pathlib import Path
 
 import pytest
@@ -55,6 +58,21 @@ def test_page_has_a_row_per_task_a_column_per_report_and_each_source(tmp_path: P
     )
     assert "(../partial.json)" in text  # linked relative to the page
     assert text.count("## libero_object") == 1
+
+
+def test_committed_page_is_what_its_command_writes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A cell typed into results/libero.md by hand, or a report changed after the page was
+    written, fails here: the page's "Written by" command is run again on the committed
+    reports."""
+    monkeypatch.chdir(ROOT)  # the command names its reports relative to the repository root
+    page = ROOT / "results" / "libero.md"
+    text = page.read_text()
+    written_by = re.search(r"^Written by `(xil libero-table .+)`\.$", text, re.MULTILINE)
+    assert written_by, "results/libero.md names no `xil libero-table` command"
+    argv = shlex.split(written_by.group(1))
+    specs = [argv[i + 1] for i, flag in enumerate(argv) if flag == "--column"]
+    assert argv[argv.index("--out") + 1] == "results/libero.md"
+    assert markdown(parse_columns(specs), written_by.group(1), Path("results/libero.md")) == text
 
 
 def test_bad_columns_and_reports_are_refused_by_name(tmp_path: Path) -> None:

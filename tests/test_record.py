@@ -1,5 +1,5 @@
 """``xil record`` writes a model's evaluation records from ``xil eval --report`` files, and the
-shipped model's records are exactly what it writes from the reports they cite."""
+shipped models' records are exactly what it writes from the reports they cite."""
 
 from __future__ import annotations
 
@@ -14,39 +14,54 @@ from xil_cli.main import main
 from xil_cli.record import evaluation_record
 from xil_server.checkpoint import load_checkpoint, load_meta
 
-# The shipped model's evaluations: 50 test seeds from 100000, 50 validation seeds from 200000,
-# and its ONNX export (`xil export`, served by onnxruntime) on the 50 test seeds.
-SHIPPED_EVALUATIONS = {
-    "test": (100_000, "torch"),
-    "validation": (200_000, "torch"),
-    "onnx_test": (100_000, "onnxruntime"),
+LIBERO_MODEL = ROOT / "models" / "libero-object-state-beso"
+
+# Each shipped model's records: record name -> (the fields that say what was evaluated,
+# episodes, runtime). Lift: 50 test seeds from 100000, 50 validation seeds from 200000, and its
+# ONNX export (`xil export`, served by onnxruntime) on the test seeds. LIBERO-Object: official
+# init states 0-9 of every task in torch and from its ONNX export, and its ONNX export on all
+# 500 official init states.
+LIBERO_OBJECT = {"suite": "libero_object", "tasks": ""}
+SHIPPED_EVALUATIONS: dict[Path, dict[str, tuple[dict[str, object], int, str]]] = {
+    SHIPPED_MODEL: {
+        "test": ({"seed_start": 100_000}, 50, "torch"),
+        "validation": ({"seed_start": 200_000}, 50, "torch"),
+        "onnx_test": ({"seed_start": 100_000}, 50, "onnxruntime"),
+    },
+    LIBERO_MODEL: {
+        "official_init0-9": ({**LIBERO_OBJECT, "init_states": "0-9"}, 100, "torch"),
+        "onnx_official_init0-9": ({**LIBERO_OBJECT, "init_states": "0-9"}, 100, "onnxruntime"),
+        "onnx_official": ({**LIBERO_OBJECT, "init_states": ""}, 500, "onnxruntime"),
+    },
 }
 
 
-def test_shipped_records_are_what_the_tool_writes(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("model", list(SHIPPED_EVALUATIONS), ids=lambda path: path.name)
+def test_shipped_records_are_what_the_tool_writes(
+    model: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.chdir(ROOT)  # records cite their reports relative to the repository root
-    evaluation = load_meta(SHIPPED_MODEL).evaluation or {}
-    assert set(evaluation) == set(SHIPPED_EVALUATIONS)
+    meta = load_meta(model)
+    evaluation = meta.evaluation or {}
+    assert set(evaluation) == set(SHIPPED_EVALUATIONS[model])
     for name, record in evaluation.items():
         report = json.loads(Path(record["report"]).read_text())
         assert record == evaluation_record(report, record["report"]), name
-        seed_start, runtime = SHIPPED_EVALUATIONS[name]
-        assert (record["seed_start"], record["episodes"], record["runtime"]) == (
-            seed_start,
-            50,
-            runtime,
-        ), name
-        assert report["model"]["name"] == "lift-state-beso"
+        fields, episodes, runtime = SHIPPED_EVALUATIONS[model][name]
+        assert {key: record[key] for key in fields} == fields, name
+        assert (record["episodes"], record["runtime"]) == (episodes, runtime), name
+        assert (report["model"]["name"], report["model"]["version"]) == (meta.name, meta.version)
         assert record["git_commit"] and not record["git_commit"].endswith("-dirty"), name
 
 
-def test_shipped_provenance_has_no_hand_written_fields() -> None:
+@pytest.mark.parametrize("model", list(SHIPPED_EVALUATIONS), ids=lambda path: path.name)
+def test_shipped_provenance_has_no_hand_written_fields(model: Path) -> None:
     """The provenance holds the fields ``xil train`` writes (training.trainer), nothing else."""
     written_by_train = {
         "data", "data_sha256", "demos", "samples", "command", "seed", "git_commit",
         "parameters", "observation_settings", "steps",
     }  # fmt: skip
-    assert set(load_meta(SHIPPED_MODEL).provenance) <= written_by_train
+    assert set(load_meta(model).provenance) <= written_by_train
 
 
 @pytest.fixture
