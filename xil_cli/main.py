@@ -392,8 +392,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--suite",
         default="",
         help="a LIBERO suite with a scripted expert (libero_object, libero_spatial): demos in "
-        "LIBERO's schema from seeded sampled init states, both cameras at 128 px unless --image-size (runs in .venv-libero; "
-        "docs/libero.md)",
+        "LIBERO's schema from seeded sampled init states, both cameras at 128 px unless "
+        "--image-size (runs in .venv-libero; docs/libero.md)",
     )
     p.add_argument("--tasks", default="", help="--suite: task indices, e.g. 0-9 (default all)")
     p.add_argument("--episodes-per-task", type=int, default=50, help="--suite: demos per task")

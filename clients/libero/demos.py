@@ -7,9 +7,9 @@ official init states have them (``ls.ROBOT_INIT_NOISE``). The seed and the resul
 MuJoCo state are recorded per demo. In a scene with fixtures (LIBERO-Spatial's cabinet and
 stove) every reset rebuilds the model, which places them; such a reset also depends on the
 placement before it, so there the seed gives the recorded state again only up to the
-placement's spread, and the recorded state is the exact record. A sampled state that matches one of the task's official evaluation
-init states (``same_state``) is refused, so demos never start where the benchmark
-evaluates. Then, as in an evaluation, ``SETTLE_STEPS`` zero actions let the objects settle,
+placement's spread, and the recorded state is the exact record. A sampled state that
+matches one of the task's official evaluation init states (``same_state``) is refused, so
+demos never start where the benchmark evaluates. Then, as in an evaluation, ``SETTLE_STEPS`` zero actions let the objects settle,
 and the suite's expert (``clients.libero.expert.expert_for``) runs until LIBERO's success check
 holds. Only successful episodes are kept.
 
@@ -78,6 +78,10 @@ class SeededEnv(_TaskEnv):
 @dataclass(frozen=True)
 class SeededSim(LiberoSim):
     """LiberoSim, but an episode starts from the state LIBERO's sampler draws for its seed."""
+
+    # the arm's start as the official init states have it: a sampled start must draw it, where
+    # an official init state sets it
+    robot_noise: float = ls.ROBOT_INIT_NOISE
 
     def make(self, task: str) -> SeededEnv:
         env, spec = self.build(task)
@@ -158,7 +162,7 @@ def record_suite_demos(
     chosen = SuiteConfig(suite=suite, tasks=tasks).task_list()
     cameras = ls.CAMERAS if images else ()
     observations = Observations((), cameras, tuple((image_size, image_size) for _ in cameras))
-    sim = SeededSim(suite, observations, ls.HORIZONS[suite], ls.ROBOT_INIT_NOISE)
+    sim = SeededSim(suite, observations, ls.HORIZONS[suite])
     max_attempts = min(2 * episodes_per_task + 10, SEEDS_PER_TASK)
     summary = SuiteDemoSummary()
     with atomic_path(Path(out)) as tmp, h5py.File(tmp, "w") as f:
