@@ -35,12 +35,12 @@ if not (LIBERO_VENV / ".installed").exists():
 
 # libero_object task 0; a task_embedding model refuses any other instruction, or none.
 INSTRUCTION = "pick up the alphabet soup and place it in the basket"
-# object-slots: the suite-wide layout, 11 categories x 8 in libero_object (clients/libero/suite.py)
+# object-slots: the suite-wide layout (clients/libero/suite.py), 11 kinds x 11 in libero_object
 STATE_KEYS = {
     "robot0_eef_pos": 3,
     "robot0_gripper_qpos": 2,
     "alphabet_soup_1_pos": 3,
-    "object-slots": 88,
+    "object-slots": 121,
 }
 CAMERA = "agentview_image"
 CHUNK = 4

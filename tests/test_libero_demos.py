@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from clients.libero.demos import STATE_TOLERANCE, same_state
+from clients.libero.suite import SLOT_WIDTH
 from clients.sim.rendering import gl_unavailable_reason
 from training.dataset import DemoDataset
 
@@ -100,6 +101,15 @@ def test_demo_from_a_seeded_state_in_libero_schema(tmp_path: Path) -> None:
         demo = f["data/demo_0"]
         seed, initial = int(demo.attrs["seed"]), np.asarray(demo.attrs["init_state"])
         rewards, actions = np.asarray(demo["rewards"]), np.asarray(demo["actions"])
+        slots = np.asarray(demo["obs/object-slots"]).reshape(len(rewards), -1, SLOT_WIDTH)
+        soup, eef = (
+            np.asarray(demo["obs/alphabet_soup_1_pos"]),
+            np.asarray(demo["obs/robot0_eef_pos"]),
+        )
+    # object-slots' first slot is the alphabet soup (kinds sorted by name): its pose and its
+    # offset from the gripper agree with LIBERO's own keys on every frame.
+    np.testing.assert_allclose(slots[:, 0, :3], soup, atol=1e-6)
+    np.testing.assert_allclose(slots[:, 0, 7:10], soup - eef, atol=1e-6)
     assert seed == 7  # task 0's first seed: --seed-start + 1000 * task
     assert rewards[-1] == 1.0 and actions.shape == (len(rewards), 7)
 

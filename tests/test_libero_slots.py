@@ -18,6 +18,7 @@ def _obs(**positions: tuple[float, float, float]) -> dict[str, np.ndarray]:
     for k, (name, pos) in enumerate(positions.items(), start=1):
         out[name + "_pos"] = np.array(pos, dtype=np.float64)
         out[name + "_quat"] = np.full(4, float(k))
+    out[ls.EEF_POS] = np.array([0.1, -0.2, 1.0])
     return out
 
 
@@ -43,16 +44,17 @@ def test_same_category_instances_are_ordered_by_position_not_by_name() -> None:
     )
 
 
-def test_object_slots_packs_pose_and_presence_with_empty_slots_zero() -> None:
+def test_object_slots_packs_pose_offset_and_presence_with_empty_slots_zero() -> None:
     obs = _obs(akita_black_bowl_1=(0.2, 0.0, 0.9), plate_1=(0.5, 0.6, 0.7))
     slots = ls.slot_instances(LAYOUT, ("akita_black_bowl_1", "plate_1"), obs)
     vector = ls.object_slots(slots, obs)
     assert vector.shape == (len(LAYOUT) * ls.SLOT_WIDTH,) and vector.dtype == np.float32
     rows = vector.reshape(len(LAYOUT), ls.SLOT_WIDTH)
-    np.testing.assert_allclose(rows[0], [0.2, 0.0, 0.9, 1, 1, 1, 1, 1], rtol=1e-6)
-    np.testing.assert_array_equal(rows[1], np.zeros(8))  # the second bowl slot: no such bowl
-    np.testing.assert_array_equal(rows[2], np.zeros(8))  # no cookies in this task
-    np.testing.assert_allclose(rows[3], [0.5, 0.6, 0.7, 2, 2, 2, 2, 1], rtol=1e-6)
+    # the gripper stands at (0.1, -0.2, 1.0): each offset is the object's position minus it
+    np.testing.assert_allclose(rows[0], [0.2, 0, 0.9, 1, 1, 1, 1, 0.1, 0.2, -0.1, 1], atol=1e-6)
+    np.testing.assert_array_equal(rows[1], np.zeros(11))  # the second bowl slot: no such bowl
+    np.testing.assert_array_equal(rows[2], np.zeros(11))  # no cookies in this task
+    np.testing.assert_allclose(rows[3], [0.5, 0.6, 0.7, 2, 2, 2, 2, 0.4, 0.8, -0.3, 1], atol=1e-6)
 
 
 def test_a_slot_keeps_its_instance_when_the_objects_move_past_each_other() -> None:

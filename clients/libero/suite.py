@@ -52,9 +52,15 @@ PROPRIO_KEYS = (
 )
 OBJECT_SUFFIXES = ("_pos", "_quat", "_to_robot0_eef_pos", "_to_robot0_eef_quat")
 # The suite-wide object layout (``object_slots``): one fixed slot per object category (two for
-# a category that some task has twice), each its pose and a presence flag.
+# a category that some task has twice), each its pose, its offset from the gripper and a
+# presence flag.
 OBJECT_SLOTS = "object-slots"
-SLOT_WIDTH = 8  # position (3), quaternion xyzw (4), present (1): zeros where absent
+# position (3), quaternion xyzw (4), position minus robot0_eef_pos (3), present (1); zeros
+# where absent. The offset is what reaching and grasping act on: without it a policy must
+# subtract two tokens' positions by attention, and the first slot policies (width 8) missed
+# the target by 3-9 cm laterally on the bottles (docs/libero.md).
+SLOT_WIDTH = 11
+EEF_POS = "robot0_eef_pos"
 # The official init states start the arm off its home pose: over the 50 states of
 # libero_object tasks 0 and 3 each arm joint spreads by 0.017-0.022 rad (sd), robosuite's
 # "default" initialization noise (gaussian, 0.02 rad). LIBERO's ControlEnv turns that noise
@@ -172,13 +178,16 @@ def slot_instances(
 
 
 def object_slots(instances: Sequence[str | None], obs: Mapping[str, np.ndarray]) -> np.ndarray:
-    """(len(instances) * SLOT_WIDTH,) float32: each slot's instance's position, quaternion and
-    1, or zeros for an empty slot. A fixed layout across the suite's tasks, so that one policy
-    reads every task's scene the same way and learns the target from the instruction."""
+    """(len(instances) * SLOT_WIDTH,) float32: each slot's instance's position, quaternion,
+    position minus the gripper's (``obs[EEF_POS]``, world frame) and 1, or zeros for an empty
+    slot. A fixed layout across the suite's tasks, so that one policy reads every task's scene
+    the same way and learns the target from the instruction."""
     out = np.zeros((len(instances), SLOT_WIDTH), dtype=np.float32)
+    eef = np.asarray(obs[EEF_POS], dtype=np.float64)
     for row, name in zip(out, instances, strict=True):
         if name is not None:
-            row[:3], row[3:7], row[7] = obs[name + "_pos"], obs[name + "_quat"], 1.0
+            pos = np.asarray(obs[name + "_pos"], dtype=np.float64)
+            row[:3], row[3:7], row[7:10], row[10] = pos, obs[name + "_quat"], pos - eef, 1.0
     return out.reshape(-1)
 
 
