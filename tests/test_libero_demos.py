@@ -24,6 +24,7 @@ import pytest
 
 from clients.libero.demos import STATE_TOLERANCE, same_state
 from clients.libero.suite import SLOT_WIDTH
+from clients.sim.experts.perturb import Perturbation
 from clients.sim.rendering import gl_unavailable_reason
 from training.dataset import DemoDataset
 
@@ -173,3 +174,34 @@ def test_spatial_demo_takes_the_bowl_from_the_drawer_to_the_plate(tmp_path: Path
     # attempts drew.
     fresh = _reference("libero_spatial", 4, seed, tmp_path)["replay"]
     np.testing.assert_allclose(fresh[1:], initial[1:], atol=0.05)
+
+
+PERTURB = "sigma=0.2,push_prob=0.05,push_steps=5,push_scale=0.5,seed=3"
+
+
+@pytest.mark.skipif(_NO_VENV, reason=_VENV_REASON)
+def test_perturbed_demo_executes_the_perturbation_and_records_the_expert(
+    tmp_path: Path,
+) -> None:
+    """``--perturb`` on a suite (DART-style): the environment stepped with the expert's action
+    perturbed, the label is the expert's own. Replaying the perturbation's stream for the
+    recorded seed on the recorded labels gives exactly the recorded executed actions."""
+    out = tmp_path / "perturbed.hdf5"
+    done = subprocess.run(
+        [sys.executable, "-m", "xil_cli", "demos", "--suite", "libero_object", "--tasks", "0",
+         "--episodes-per-task", "1", "--state-only", "--seed-start", "7", "--perturb", PERTURB,
+         "--out", str(out), "--quiet"],
+        cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True,
+        timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    with h5py.File(out) as f:
+        settings = json.loads(f["data"].attrs["perturb"])
+        demo = f["data/demo_0"]
+        seed = int(demo.attrs["seed"])
+        labels, executed = np.asarray(demo["actions"]), np.asarray(demo["executed_actions"])
+    perturbation = Perturbation.parse(PERTURB)
+    assert settings == perturbation.to_dict()
+    perturber = perturbation.for_episode(seed)
+    np.testing.assert_array_equal(executed, np.stack([perturber(a) for a in labels]))
+    assert np.abs(executed[:, :3] - labels[:, :3]).max() > 0.1  # it did perturb

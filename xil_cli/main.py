@@ -202,6 +202,7 @@ def _demos_suite(args: argparse.Namespace) -> int:
     if (status := _in_libero_venv(args)) is not None:
         return status
     from clients.libero.demos import IMAGE_SIZE, record_suite_demos
+    from clients.sim.experts.perturb import Perturbation
 
     summary = record_suite_demos(
         args.suite,
@@ -212,6 +213,7 @@ def _demos_suite(args: argparse.Namespace) -> int:
         images=not args.state_only,
         image_size=args.image_size or IMAGE_SIZE,
         progress=not args.quiet,
+        perturb=Perturbation.parse(args.perturb) if args.perturb else None,
     )
     print(
         f"xil demos: attempted {summary.attempted}, kept {summary.kept} successful episodes "

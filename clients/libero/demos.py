@@ -20,14 +20,16 @@ Layout written (``training.demos.write_demo`` per demo, plus LIBERO's attributes
                               env_args (JSON), suite, tasks (JSON [{task, name,
                               language_instruction}]), expert, attempted, kept, total,
                               cameras (JSON list), image_size (JSON {camera: [H, W]}),
-                              depth ([]), pointcloud (null)
+                              depth ([]), pointcloud (null), perturb (JSON
+                              Perturbation settings, or null)
     data/demo_<i>             attrs: num_samples, seed, task, task_name,
                               language_instruction, init_state (the flattened MuJoCo state
                               the seed's reset gave, before settling)
     data/demo_<i>/obs/<key>   every low-dim observation (proprio, every object's pose,
                               object-state, object-slots), row t before action t
     data/demo_<i>/obs/<camera>_image   (T, H, W, 3) uint8, upright (unless state only)
-    data/demo_<i>/actions     (T, 7) float32 OSC_POSE deltas + gripper
+    data/demo_<i>/actions     (T, 7) float32 OSC_POSE deltas + gripper: the expert's
+    data/demo_<i>/executed_actions   (T, 7) float32, only with --perturb: what was executed
     data/demo_<i>/rewards, dones, states   (T,), (T,), (T, S): LIBERO's 0/1 reward,
                               1 on the last step, the flattened MuJoCo state per row
 """
@@ -46,6 +48,7 @@ import numpy as np
 from clients.libero import suite as ls
 from clients.libero.evaluate import LiberoSim, Observations, SuiteConfig, _TaskEnv
 from clients.libero.expert import SETUPS, PickPlaceExpert, expert_for, rollout, soft_reset
+from clients.sim.experts.perturb import Perturbation
 from clients.sim.runner import Episode as RunEpisode
 from training.demos import Episode, atomic_path, is_low_dim, write_demo
 
@@ -121,10 +124,25 @@ class SuiteDemoSummary:
 
 
 def record_episode(
-    sim: SeededSim, env: SeededEnv, episode: RunEpisode, expert: PickPlaceExpert, images: bool
+    sim: SeededSim,
+    env: SeededEnv,
+    episode: RunEpisode,
+    expert: PickPlaceExpert,
+    images: bool,
+    perturb: Perturbation | None = None,
 ) -> tuple[Episode, dict[str, Any]]:
-    """One expert episode from ``episode.seed``'s sampled state, every frame recorded."""
+    """One expert episode from ``episode.seed``'s sampled state, every frame recorded. With an
+    active ``perturb`` the environment steps with the expert's action perturbed
+    (``Perturbation.for_episode(seed)``), and the expert's clean action is the label."""
     demo = Episode(seed=episode.seed, obs={}, actions=[], rewards=[], states=[])
+    execute = None
+    if perturb is not None and perturb.active:
+        perturber, demo.executed = perturb.for_episode(episode.seed), []
+
+        def execute(action: np.ndarray) -> np.ndarray:
+            assert demo.executed is not None
+            demo.executed.append(perturber(action))
+            return demo.executed[-1]
 
     def record(obs: dict[str, np.ndarray], action: np.ndarray) -> None:
         for key, value in obs.items():
@@ -134,7 +152,7 @@ def record_episode(
         demo.actions.append(np.asarray(action, dtype=np.float32))
         demo.rewards.append(0.0)
 
-    result = rollout(sim, env, episode, expert, record)
+    result = rollout(sim, env, episode, expert, record, execute)
     demo.success = bool(result["success"])
     if demo.success:
         demo.rewards[-1] = 1.0  # LIBERO's sparse reward: 1 once the goal holds
@@ -151,9 +169,11 @@ def record_suite_demos(
     images: bool = True,
     image_size: int = IMAGE_SIZE,
     progress: bool = True,
+    perturb: Perturbation | None = None,
 ) -> SuiteDemoSummary:
     """``episodes_per_task`` successful expert demos per task of ``tasks`` ("0-9"; "" all),
-    written to ``out``; at most ``2 * episodes_per_task + 10`` attempts per task."""
+    written to ``out``; at most ``2 * episodes_per_task + 10`` attempts per task. ``perturb``:
+    DART-style, as ``xil demos --perturb`` for robosuite (``record_episode``)."""
     if suite not in SETUPS:
         raise ValueError(f"no scripted expert for {suite!r}; available: {', '.join(SETUPS)}")
     if episodes_per_task < 1:
@@ -181,7 +201,7 @@ def record_suite_demos(
                     counts["attempted"] += 1
                     summary.attempted += 1
                     try:
-                        demo, result = record_episode(sim, env, episode, expert, images)
+                        demo, result = record_episode(sim, env, episode, expert, images, perturb)
                     except OfficialStateError as err:
                         print(f"skipped: {err}", flush=True)
                         continue
@@ -199,6 +219,8 @@ def record_suite_demos(
             finally:
                 sim.close(env)
         _file_attrs(data, suite, chosen, observations, summary)
+        active = perturb is not None and perturb.active
+        data.attrs["perturb"] = perturb.to_json() if perturb is not None and active else "null"
     summary.seconds = time.perf_counter() - start
     return summary
 

@@ -573,10 +573,12 @@ def rollout(
     episode: Any,
     expert: PickPlaceExpert,
     record: Callable[[dict[str, np.ndarray], np.ndarray], None] | None = None,
+    execute: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """One episode of ``expert`` in ``sim`` (a LiberoSim: ``env.env`` is LIBERO's environment),
     until LIBERO's success check holds or the horizon ends; ``record(obs, action)`` sees every
-    observation and the action taken from it."""
+    observation and the expert's action from it; ``execute(action)``: the action the
+    environment is stepped with instead (a perturbation; default the expert's own)."""
     obs = sim.reset(env, episode)
     expert.reset()
     for step in range(episode.horizon):
@@ -585,7 +587,8 @@ def rollout(
         action = expert.act(obs, footprint(raw, expert.target), points)
         if record is not None:
             record(obs, action)
-        obs = sim.step(env, action.astype(np.float64))
+        executed = action if execute is None else execute(action)
+        obs = sim.step(env, executed.astype(np.float64))
         if sim.success(env):
             return {**episode.label(), "success": True, "length": step + 1, "latencies_ms": []}
     return {**episode.label(), "success": False, "length": episode.horizon, "latencies_ms": []}
