@@ -18,9 +18,8 @@ LIBERO_MODEL = ROOT / "models" / "libero-object-state-beso"
 
 # Each shipped model's records: record name -> (the fields that say what was evaluated,
 # episodes, runtime). Lift: 50 test seeds from 100000, 50 validation seeds from 200000, and its
-# ONNX export (`xil export`, served by onnxruntime) on the test seeds. LIBERO-Object: official
-# init states 0-9 of every task in torch and from its ONNX export, and its ONNX export on all
-# 500 official init states.
+# ONNX export (`xil export`, served by onnxruntime) on the test seeds. LIBERO-Object: all 500
+# official init states from its ONNX export, and init states 0-9 of every task in torch.
 LIBERO_OBJECT = {"suite": "libero_object", "tasks": ""}
 SHIPPED_EVALUATIONS: dict[Path, dict[str, tuple[dict[str, object], int, str]]] = {
     SHIPPED_MODEL: {
@@ -29,9 +28,8 @@ SHIPPED_EVALUATIONS: dict[Path, dict[str, tuple[dict[str, object], int, str]]] =
         "onnx_test": ({"seed_start": 100_000}, 50, "onnxruntime"),
     },
     LIBERO_MODEL: {
-        "official_init0-9": ({**LIBERO_OBJECT, "init_states": "0-9"}, 100, "torch"),
-        "onnx_official_init0-9": ({**LIBERO_OBJECT, "init_states": "0-9"}, 100, "onnxruntime"),
         "onnx_official": ({**LIBERO_OBJECT, "init_states": ""}, 500, "onnxruntime"),
+        "official_init0-9": ({**LIBERO_OBJECT, "init_states": "0-9"}, 100, "torch"),
     },
 }
 
