@@ -253,8 +253,7 @@ def record_demos(
             data.attrs["expert"] = expert.name
             data.attrs["attempted"] = summary.attempted
             data.attrs["kept"] = summary.kept
-            active = perturb is not None and perturb.active
-            data.attrs["perturb"] = perturb.to_json() if perturb is not None and active else "null"
+            data.attrs["perturb"] = Perturbation.file_attr(perturb)
             write_observation_attrs(data, options)
     finally:
         if bar is not None:

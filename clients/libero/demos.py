@@ -9,9 +9,10 @@ stove) every reset rebuilds the model, which places them; such a reset also depe
 placement before it, so there the seed gives the recorded state again only up to the
 placement's spread, and the recorded state is the exact record. A sampled state that
 matches one of the task's official evaluation init states (``same_state``) is refused, so
-demos never start where the benchmark evaluates. Then, as in an evaluation, ``SETTLE_STEPS`` zero actions let the objects settle,
-and the suite's expert (``clients.libero.expert.expert_for``) runs until LIBERO's success check
-holds. Only successful episodes are kept.
+demos never start where the benchmark evaluates. Then, as in an evaluation, ``SETTLE_STEPS``
+zero actions let the objects settle, and the suite's expert
+(``clients.libero.expert.expert_for``) runs until LIBERO's success check holds. Only
+successful episodes are kept.
 
 Layout written (``training.demos.write_demo`` per demo, plus LIBERO's attributes)::
 
@@ -137,12 +138,13 @@ def record_episode(
     demo = Episode(seed=episode.seed, obs={}, actions=[], rewards=[], states=[])
     execute = None
     if perturb is not None and perturb.active:
-        perturber, demo.executed = perturb.for_episode(episode.seed), []
+        perturber = perturb.for_episode(episode.seed)
+        executed: list[np.ndarray] = []
+        demo.executed = executed
 
         def execute(action: np.ndarray) -> np.ndarray:
-            assert demo.executed is not None
-            demo.executed.append(perturber(action))
-            return demo.executed[-1]
+            executed.append(perturber(action))
+            return executed[-1]
 
     def record(obs: dict[str, np.ndarray], action: np.ndarray) -> None:
         for key, value in obs.items():
@@ -219,8 +221,7 @@ def record_suite_demos(
             finally:
                 sim.close(env)
         _file_attrs(data, suite, chosen, observations, summary)
-        active = perturb is not None and perturb.active
-        data.attrs["perturb"] = perturb.to_json() if perturb is not None and active else "null"
+        data.attrs["perturb"] = Perturbation.file_attr(perturb)
     summary.seconds = time.perf_counter() - start
     return summary
 

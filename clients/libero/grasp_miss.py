@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import re
 import sys
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,12 @@ def target_kind(instruction: str, layout: tuple[str, ...]) -> str:
     return kind
 
 
+@cache
+def _task_indices(suite: str) -> dict[str, int]:
+    """Each task's instruction -> its index in ``suite``."""
+    return {ls.task(suite, i).instruction: i for i in range(ls.num_tasks(suite))}
+
+
 def miss_cm(path: Path, suite: str) -> tuple[int, bool, float | None]:
     """(task, success, horizontal miss in cm, None if the gripper never closed) of one file."""
     rec = recording.read(path)
@@ -45,14 +52,13 @@ def miss_cm(path: Path, suite: str) -> tuple[int, bool, float | None]:
     layout = ls.object_layout(suite)
     instruction = rec.header["session"]["instruction"]
     slot = layout.index(target_kind(instruction, layout))
-    tasks = {ls.task(suite, i).instruction: i for i in range(ls.num_tasks(suite))}
-    task = tasks[instruction]
+    task = _task_indices(suite)[instruction]
     closed = [i for i, f in enumerate(rec.frames) if (f.executed[:, -1] > 0).any()]
     if not closed or closed[0] + 1 >= len(rec.frames):
         return task, success, None
     obs = rec.frames[closed[0] + 1].observations
     slots = obs[ls.OBJECT_SLOTS].reshape(len(layout), -1)
-    gap = slots[slot, :2] - obs["robot0_eef_pos"][:2]
+    gap = slots[slot, :2] - obs[ls.EEF_POS][:2]
     return task, success, 100 * float(np.linalg.norm(gap))
 
 

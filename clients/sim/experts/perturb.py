@@ -67,6 +67,12 @@ class Perturbation:
     def to_json(self) -> str:
         return json.dumps(self.to_dict())
 
+    @staticmethod
+    def file_attr(perturb: Perturbation | None) -> str:
+        """A demo file's ``perturb`` attribute: the settings as JSON, or "null" when none or
+        inactive (plain demonstrations)."""
+        return perturb.to_json() if perturb is not None and perturb.active else "null"
+
     def for_episode(self, episode_seed: int) -> Perturber:
         return Perturber(self, episode_seed)
 
