@@ -164,6 +164,31 @@ def clip_encoder(cfg: ClipTextConfig) -> ClipText:
     return encoder
 
 
+def test_clip_training_path_keeps_tower_features_until_the_weights_change() -> None:
+    """embed_instructions (training) equals embed (export, serving) row for row, gradients
+    reach the projection, and a weight load is seen at once (nothing stale is kept)."""
+    encoder = clip_encoder(ClipTextConfig.model_validate(CLIP))
+    texts = ["pick up", "open it", "pick up"]
+
+    def reference() -> torch.Tensor:
+        return encoder.embed(torch.from_numpy(encoder.tokenizer.ids(texts)))
+
+    out = encoder.embed_instructions(texts)
+    torch.testing.assert_close(out, reference())
+    out.sum().backward()
+    assert encoder.proj.weight.grad is not None and encoder.proj.weight.grad.abs().sum() > 0
+    calls = []
+    hook = encoder.tower.register_forward_hook(lambda *_: calls.append(1))
+    encoder.embed_instructions(texts)
+    assert calls == []  # the frozen tower did not run again
+    hook.remove()
+    state = {k: v + 0.1 for k, v in encoder.state_dict().items()}
+    encoder.load_state_dict(state)
+    torch.testing.assert_close(encoder.embed_instructions(texts), reference())
+    encoder.double()
+    assert encoder.embed_instructions(texts).dtype == torch.float64
+
+
 def test_hf_tokenizer_file(tmp_path: Path) -> None:
     """A local tokenizer.json through the tokenizers package, or a message naming it."""
     cfg = ClipTextConfig.model_validate({**CLIP, "tokenizer": str(tmp_path / "tokenizer.json")})

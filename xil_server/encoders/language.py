@@ -9,7 +9,7 @@ encoders can read it too.
 from __future__ import annotations
 
 from abc import abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from functools import cached_property
 from pathlib import Path
 
@@ -21,7 +21,13 @@ from torch import nn
 from xil_server.checkpoint import CheckpointError, load_tensors
 from xil_server.config import ClipTextConfig, LanguageConfig, PolicySpec, TaskEmbeddingConfig
 from xil_server.interfaces import ObservationEncoder
-from xil_server.language import LANGUAGE_KEY, ClipTokenizer, TaskTable, instruction_tokenizer
+from xil_server.language import (
+    DEFAULT_INSTRUCTION_CACHE,
+    LANGUAGE_KEY,
+    ClipTokenizer,
+    TaskTable,
+    instruction_tokenizer,
+)
 
 
 class LanguageEncoder(ObservationEncoder):
@@ -195,19 +201,44 @@ class ClipTextTower(nn.Module):
 
 
 class ClipText(LanguageEncoder):
-    """The frozen CLIP text tower, then a trained Linear(embed_dim, D)."""
+    """The frozen CLIP text tower, then a trained Linear(embed_dim, D).
+
+    ``embed_instructions`` (the training path) keeps the tower's features of each
+    instruction: the tower is frozen, so they cannot change while the projection trains, and
+    a training step asks for the same few instructions again (ViT-B/32's tower on 10
+    instructions costs 1.7 s on one CPU thread, several times the rest of a state policy's
+    step). Loading weights or moving the module forgets them. ``embed`` (export, serving)
+    always runs the tower; the serving engine caches its embeddings itself.
+    """
 
     def __init__(self, cfg: ClipTextConfig, spec: PolicySpec, dim: int, obs_history: int) -> None:
         super().__init__(cfg)
         self.weights = None if cfg.weights is None else Path(cfg.weights)
         self.tower = ClipTextTower(cfg).requires_grad_(False)
         self.proj = nn.Linear(cfg.embed_dim, dim)
+        self._features: dict[str, torch.Tensor] = {}  # instruction -> tower output (embed_dim,)
+        self.register_load_state_dict_post_hook(lambda module, _keys: module._features.clear())
 
     def load_pretrained(self) -> None:
         if self.weights is not None:
             self.tower.load_openai(self.weights)
+            self._features.clear()
+
+    def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], recurse: bool = True) -> ClipText:
+        self._features.clear()  # .to(device) / .double(): the kept features would be stale
+        return super()._apply(fn, recurse)
 
     def embed(self, ids: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():  # frozen: no activations kept for a backward pass
             features = self.tower(ids)
         return self.proj(features)
+
+    def embed_instructions(self, instructions: Sequence[str]) -> torch.Tensor:
+        missing = [t for t in dict.fromkeys(instructions) if t not in self._features]
+        if missing:
+            if len(self._features) + len(missing) > DEFAULT_INSTRUCTION_CACHE:
+                self._features.clear()  # any text is an instruction: bound what is kept
+            ids = torch.from_numpy(self.tokenizer.ids(missing)).to(self.proj.weight.device)
+            with torch.no_grad():
+                self._features.update(zip(missing, self.tower(ids), strict=True))
+        return self.proj(torch.stack([self._features[t] for t in instructions]))
