@@ -246,6 +246,14 @@ def _replay(args: argparse.Namespace) -> int:
     return run(args, _connection(args))
 
 
+def _merge_demos(args: argparse.Namespace) -> int:
+    from training.merge import merge_demos
+
+    counts = merge_demos(args.inputs, args.out)
+    print(f"xil merge-demos: {args.out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    return 0
+
+
 def _record(args: argparse.Namespace) -> int:
     from xil_cli.record import record_evaluation
 
@@ -441,6 +449,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pointcloud-sampling", choices=("random", "fps"), default="random")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_demos)
+
+    p = sub.add_parser(
+        "merge-demos", help="demo files recorded in parallel (other --tasks) -> one file"
+    )
+    p.add_argument("inputs", type=Path, nargs="+", help="HDF5 demo files, in the order to keep")
+    p.add_argument("--out", type=Path, required=True, help="the merged HDF5 file")
+    p.set_defaults(func=_merge_demos)
 
     p = sub.add_parser("train", help="train a policy from a config file")
     p.add_argument("--config", type=Path, required=True, help="JSON training config")

@@ -52,6 +52,7 @@ from clients.libero.expert import SETUPS, PickPlaceExpert, expert_for, rollout, 
 from clients.sim.experts.perturb import Perturbation
 from clients.sim.runner import Episode as RunEpisode
 from training.demos import Episode, atomic_path, is_low_dim, write_demo
+from training.merge import problem_info
 
 IMAGE_SIZE = 128  # LIBERO's datasets record both cameras at 128 x 128
 # Two states are the same init state when every qpos / qvel entry (the flattened state minus
@@ -242,17 +243,9 @@ def _file_attrs(
     observations: Observations,
     summary: SuiteDemoSummary,
 ) -> None:
-    single = tasks[0] if len(tasks) == 1 else None
-    data.attrs["problem_info"] = json.dumps(
-        {
-            "problem_name": single.name if single else suite,
-            "domain_name": suite,
-            "language_instruction": single.instruction if single else "",
-        }
-    )
-    data.attrs["tasks"] = json.dumps(
-        [{"task": t.index, "name": t.name, "language_instruction": t.instruction} for t in tasks]
-    )
+    rows = [{"task": t.index, "name": t.name, "language_instruction": t.instruction} for t in tasks]
+    data.attrs["problem_info"] = problem_info(suite, rows)
+    data.attrs["tasks"] = json.dumps(rows)
     data.attrs["env_args"] = json.dumps(
         {
             "env_name": suite,
