@@ -19,7 +19,8 @@ LIBERO_MODEL = ROOT / "models" / "libero-object-state-beso"
 # Each shipped model's records: record name -> (the fields that say what was evaluated,
 # episodes, runtime). Lift: 50 test seeds from 100000, 50 validation seeds from 200000, and its
 # ONNX export (`xil export`, served by onnxruntime) on the test seeds. LIBERO-Object: all 500
-# official init states from its ONNX export, and init states 0-9 of every task in torch.
+# official init states in torch and from its ONNX export, and init states 0-9 of every task in
+# torch (the first look, before the full run).
 LIBERO_OBJECT = {"suite": "libero_object", "tasks": ""}
 SHIPPED_EVALUATIONS: dict[Path, dict[str, tuple[dict[str, object], int, str]]] = {
     SHIPPED_MODEL: {
@@ -28,6 +29,7 @@ SHIPPED_EVALUATIONS: dict[Path, dict[str, tuple[dict[str, object], int, str]]] =
         "onnx_test": ({"seed_start": 100_000}, 50, "onnxruntime"),
     },
     LIBERO_MODEL: {
+        "official": ({**LIBERO_OBJECT, "init_states": ""}, 500, "torch"),
         "onnx_official": ({**LIBERO_OBJECT, "init_states": ""}, 500, "onnxruntime"),
         "official_init0-9": ({**LIBERO_OBJECT, "init_states": "0-9"}, 100, "torch"),
     },
