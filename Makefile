@@ -48,12 +48,14 @@ demo: install
 	$(PY) scripts/demo.py --port $(PORT) --episodes $(EPISODES)
 
 # The shipped LIBERO-Object model on the official init states (all 50 per task: about 27 min
-# with 2 workers; INIT_STATES=0-4 for a 3-minute look).
+# with 2 workers; INIT_STATES=0-4 for a 3-minute look). The LIBERO-Spatial one:
+# MODEL=models/libero-spatial-state-beso SUITE=libero_spatial.
 INIT_STATES ?= 0-49
 MODEL ?= models/libero-object-state-beso
+SUITE ?= libero_object
 libero-demo: install libero
 	$(PY) scripts/demo.py --port $(PORT) --model $(MODEL) \
-		--suite libero_object --init-states $(INIT_STATES) --workers 2
+		--suite $(SUITE) --init-states $(INIT_STATES) --workers 2
 
 test: lint pytest
 

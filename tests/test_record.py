@@ -15,12 +15,14 @@ from xil_cli.record import evaluation_record
 from xil_server.checkpoint import load_checkpoint, load_meta
 
 LIBERO_MODEL = ROOT / "models" / "libero-object-state-beso"
+LIBERO_SPATIAL_MODEL = ROOT / "models" / "libero-spatial-state-beso"
 
 # Each shipped model's records: record name -> (the fields that say what was evaluated,
 # episodes, runtime). Lift: 50 test seeds from 100000, 50 validation seeds from 200000, and its
 # ONNX export (`xil export`, served by onnxruntime) on the test seeds. LIBERO-Object: all 500
 # official init states in torch and from its ONNX export, and init states 0-9 of every task in
-# torch (the first look, before the full run).
+# torch (the first look, before the full run). LIBERO-Spatial: all 500 official init states in
+# torch.
 LIBERO_OBJECT = {"suite": "libero_object", "tasks": ""}
 SHIPPED_EVALUATIONS: dict[Path, dict[str, tuple[dict[str, object], int, str]]] = {
     SHIPPED_MODEL: {
@@ -32,6 +34,9 @@ SHIPPED_EVALUATIONS: dict[Path, dict[str, tuple[dict[str, object], int, str]]] =
         "official": ({**LIBERO_OBJECT, "init_states": ""}, 500, "torch"),
         "onnx_official": ({**LIBERO_OBJECT, "init_states": ""}, 500, "onnxruntime"),
         "official_init0-9": ({**LIBERO_OBJECT, "init_states": "0-9"}, 100, "torch"),
+    },
+    LIBERO_SPATIAL_MODEL: {
+        "official": ({"suite": "libero_spatial", "tasks": "", "init_states": ""}, 500, "torch"),
     },
 }
 
