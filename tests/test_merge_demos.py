@@ -58,9 +58,7 @@ def _contents(path: Path) -> dict[str, Any]:
             out[f"{name}@{key}"] = value
 
     with h5py.File(path) as f:
-        f.visititems(visit)
-        for key, value in f["data"].attrs.items():
-            out[f"data@{key}"] = value
+        f.visititems(visit)  # every group and dataset below the root, "data" included
     return out
 
 

@@ -161,6 +161,19 @@ def atomic_path(out: Path) -> Iterator[Path]:
         tmp.unlink(missing_ok=True)
 
 
+def problem_info(suite: str, tasks: list[dict[str, Any]]) -> str:
+    """LIBERO's ``problem_info`` JSON: one task's name and instruction, or, for a file of
+    several tasks, the suite and no instruction (each demo carries its own)."""
+    single = tasks[0] if len(tasks) == 1 else None
+    return json.dumps(
+        {
+            "problem_name": single["name"] if single else suite,
+            "domain_name": suite,
+            "language_instruction": single["language_instruction"] if single else "",
+        }
+    )
+
+
 def write_observation_attrs(data: h5py.Group, options: EnvOptions) -> None:
     """The camera / depth / point-cloud settings, as JSON attributes of ``data``."""
     spec = options.to_dict()

@@ -20,7 +20,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from training.demos import atomic_path
+from training.demos import atomic_path, problem_info
 
 COUNTS = ("attempted", "kept", "total")
 # LIBERO files (clients.libero.demos): attributes that describe the tasks the file holds.
@@ -29,19 +29,6 @@ TASK_ATTRS = ("tasks", "problem_info", "env_args")
 
 class MergeError(ValueError):
     """Inputs that cannot make one file; the message names the file and the attribute."""
-
-
-def problem_info(suite: str, tasks: list[dict[str, Any]]) -> str:
-    """LIBERO's ``problem_info`` JSON: one task's name and instruction, or, for a file of
-    several tasks, the suite and no instruction (each demo carries its own)."""
-    single = tasks[0] if len(tasks) == 1 else None
-    return json.dumps(
-        {
-            "problem_name": single["name"] if single else suite,
-            "domain_name": suite,
-            "language_instruction": single["language_instruction"] if single else "",
-        }
-    )
 
 
 def merge_demos(inputs: list[Path], out: Path) -> dict[str, int]:
@@ -114,10 +101,11 @@ def _libero_task_attrs(datas: list[h5py.Group], paths: list[Path], suite: str) -
             if tasks.setdefault(task["task"], task) != task:
                 raise MergeError(f"task {task['task']} of {path} is another task's elsewhere")
     env_args = [json.loads(data.attrs["env_args"]) for data in datas]
+    base = _beyond_tasks(env_args[0])
     bddl: dict[str, str] = {}
     for args, path in zip(env_args, paths, strict=True):
         bddl |= args["env_kwargs"]["bddl_files"]
-        if _beyond_tasks(args) != _beyond_tasks(env_args[0]):
+        if _beyond_tasks(args) != base:
             raise MergeError(f"env_args of {path} differ from {paths[0]}'s beyond the tasks")
     # in place, so the keys keep the order the recorder writes them in
     env_args[0]["env_kwargs"]["bddl_files"] = dict(sorted(bddl.items(), key=lambda kv: int(kv[0])))

@@ -51,8 +51,7 @@ from clients.libero.evaluate import LiberoSim, Observations, SuiteConfig, _TaskE
 from clients.libero.expert import SETUPS, PickPlaceExpert, expert_for, rollout, soft_reset
 from clients.sim.experts.perturb import Perturbation
 from clients.sim.runner import Episode as RunEpisode
-from training.demos import Episode, atomic_path, is_low_dim, write_demo
-from training.merge import problem_info
+from training.demos import Episode, atomic_path, is_low_dim, problem_info, write_demo
 
 IMAGE_SIZE = 128  # LIBERO's datasets record both cameras at 128 x 128
 # Two states are the same init state when every qpos / qvel entry (the flattened state minus
