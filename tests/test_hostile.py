@@ -179,31 +179,39 @@ def test_second_server_on_a_used_port_fails(hostile: PolicyServer, tiny_model: P
 # --------------------------------------------------------------------------- 4. aborted streams
 
 
-def garbage_streams(target: str, count: int, cancel: bool) -> list[Any]:
-    """Streams whose first message is not a StreamRequest; closed (or cancelled) after it."""
+def garbage_streams(target: str, count: int, cancel: bool, wave: int | None = None) -> list[Any]:
+    """Streams whose first message is not a StreamRequest; closed (or cancelled) after it.
+    ``wave``: open at most that many at once (each holds a session until its end is read,
+    so more than the server's session cap at once is refused, rightly, with
+    RESOURCE_EXHAUSTED); None opens all ``count`` at once."""
     channel = grpc.insecure_channel(target)
-    calls = []
-    for _ in range(count):
-        requests: queue.Queue[bytes | None] = queue.Queue()
-        requests.put(b"\xff\xff\xff\xff garbage")
-        if not cancel:
-            requests.put(None)
-        calls.append(
-            (channel.stream_stream(STREAM)(iter(requests.get, None), metadata=AUTH), requests)
-        )
-    for call, _requests in calls:
-        if cancel:
-            time.sleep(0.005)
-            call.cancel()
-        else:
-            for _ in call:  # drain: the in-stream error, then the end
-                pass
+    calls: list[Any] = []
+    wave = wave or count
+    for first in range(0, count, wave):
+        batch = []
+        for _ in range(min(wave, count - first)):
+            requests: queue.Queue[bytes | None] = queue.Queue()
+            requests.put(b"\xff\xff\xff\xff garbage")
+            if not cancel:
+                requests.put(None)
+            batch.append(channel.stream_stream(STREAM)(iter(requests.get, None), metadata=AUTH))
+        for call in batch:
+            if cancel:
+                time.sleep(0.005)
+                call.cancel()
+            else:
+                replies = [pb.StreamResponse.FromString(r) for r in call]  # then the end
+                assert [r.WhichOneof("result") for r in replies] == ["error"]
+        calls += batch
     return calls
 
 
 def test_aborted_streams_leak_no_session(hostile: PolicyServer) -> None:
     garbage_streams(hostile.target, 50, cancel=True)
-    garbage_streams(hostile.target, 50, cancel=False)
+    wait_for(lambda: len(hostile.sessions) == 0)  # cancelled streams leave none behind
+    # Closed streams, as many at once as the cap (8) admits: a session held past its
+    # stream's end would refuse a later wave.
+    garbage_streams(hostile.target, 48, cancel=False, wave=hostile.sessions.max_sessions)
     wait_for(lambda: len(hostile.sessions) == 0)
     # The limit (8) is free: real sessions open.
     with PolicyClient(hostile.target, token=TOKEN) as client:
