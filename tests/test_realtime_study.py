@@ -54,3 +54,27 @@ def test_study_writes_and_resumes(target: str, tmp_path: Path) -> None:
     assert len(json.loads(out.with_suffix(".json").read_text())["cells"]) == 2
     for name in ("success", "completion", "smoothness"):
         assert (tmp_path / f"realtime_{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_strategy_settings_reach_the_cells_and_a_changed_one_is_not_topped_up(
+    target: str, tmp_path: Path
+) -> None:
+    out = tmp_path / "rtc"
+    cfg = StudyConfig(
+        out=out, strategies=("rtc", "sync"), latencies_ms=(100,), episodes=1, horizon=12,
+        server=target, rtc_horizon=3, rtc_method="hard", command="xil realtime-study (test)",
+    )  # fmt: skip
+    run_study(cfg, progress=False)
+    rtc = json.loads(cfg.cell_path("rtc", 100).read_text())["realtime"]
+    assert (rtc["rtc_horizon"], rtc["rtc_method"]) == (3, "hard")
+    # sync's cell does not depend on rtc's settings: stored with the defaults
+    sync = json.loads(cfg.cell_path("sync", 100).read_text())["realtime"]
+    assert (sync["rtc_horizon"], sync["rtc_method"]) == (0, "guided")
+    assert "rtc s = 3 (never below the delay), hard" in out.with_suffix(".md").read_text()
+
+    cfg.rtc_horizon, cfg.episodes = 0, 2
+    with pytest.raises(
+        ValueError, match=r"rtc_100ms.json was run with rtc_horizon 3, not rtc_horizon 0"
+    ):
+        run_study(cfg, progress=False)
+    assert len(json.loads(cfg.cell_path("rtc", 100).read_text())["per_episode"]) == 1

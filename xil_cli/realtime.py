@@ -52,6 +52,11 @@ def add_realtime_flags(p: argparse.ArgumentParser) -> None:
         default=0.01,
         help="ensemble: the i-th oldest prediction weighs exp(-m i) (default 0.01, as ACT)",
     )
+    add_bid_rtc_flags(g)
+
+
+def add_bid_rtc_flags(g: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """The settings of ``bid`` and ``rtc`` (``xil eval --realtime`` and the study)."""
     g.add_argument("--bid-samples", type=int, default=4, help="bid: chunks sampled per request")
     g.add_argument(
         "--rtc-horizon",
@@ -99,5 +104,5 @@ def add_study_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=Path, default=Path("models/lift-state-beso"))
     p.add_argument("--model-name", default="", help="model to ask --server for")
     p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--bid-samples", type=int, default=4)
+    add_bid_rtc_flags(p)
     p.add_argument("--quiet", action="store_true")

@@ -17,7 +17,7 @@ import math
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +43,22 @@ class StudyConfig:
     model_name: str = ""
     workers: int = 1
     bid_samples: int = 4
+    rtc_horizon: int = 0  # RealtimeOptions': 0 = half the chunk
+    rtc_method: str = "guided"
     command: str = ""
+
+    def options(self, strategy: str, latency: float) -> RealtimeOptions:
+        """The real-time options of one cell: the injected latency alone, and this study's
+        settings of the cell's own strategy (the other strategies' stay at RealtimeOptions'
+        defaults, so a cell's stored options change only with what changes the cell)."""
+        settings: dict[str, dict[str, Any]] = {
+            "bid": {"bid_samples": self.bid_samples},
+            "rtc": {"rtc_horizon": self.rtc_horizon, "rtc_method": self.rtc_method},
+        }
+        own = settings.get(strategy, {})
+        return RealtimeOptions(
+            strategy=strategy, inject_latency_ms=f"{latency:g}", latency="injected", **own
+        )
 
     def cell_path(self, strategy: str, latency: float) -> Path:
         return self.out / "cells" / f"{strategy}_{latency:g}ms.json"
@@ -68,13 +83,17 @@ def run_cell(cfg: StudyConfig, target: str, strategy: str, latency: float) -> di
     path = cfg.cell_path(strategy, latency)
     cell = json.loads(path.read_text()) if path.exists() else {"per_episode": []}
     have = len(cell["per_episode"])
-    if have < cfg.episodes:
-        rt = RealtimeOptions(
-            strategy=strategy,
-            inject_latency_ms=f"{latency:g}",
-            latency="injected",
-            bid_samples=cfg.bid_samples,
+    rt = cfg.options(strategy, latency)
+    stored, wanted = cell.get("realtime"), asdict(rt)
+    if stored is not None and stored != wanted:
+        changed = sorted(k for k in wanted if stored.get(k) != wanted[k])
+        was = ", ".join(f"{k} {stored.get(k)!r}" for k in changed)
+        now = ", ".join(f"{k} {wanted[k]!r}" for k in changed)
+        raise ValueError(
+            f"{path} was run with {was}, not {now}: its episodes cannot be topped up with "
+            "these options (use another --out)"
         )
+    if have < cfg.episodes:
         report = evaluate(
             EvalConfig(
                 server=target,
@@ -201,6 +220,8 @@ def study_from_args(args: Any, command: str) -> int:
         model_name=args.model_name,
         workers=args.workers,
         bid_samples=args.bid_samples,
+        rtc_horizon=args.rtc_horizon,
+        rtc_method=args.rtc_method,
         command=command,
     )
     unknown = [s for s in cfg.strategies if s not in STRATEGIES]
@@ -232,6 +253,21 @@ def run_study(cfg: StudyConfig, progress: bool = True) -> list[dict[str, Any]]:
     return stats
 
 
+def settings_text(cfg: StudyConfig) -> str:
+    """The settings of the study's strategies: its own for bid and rtc, the defaults of
+    RealtimeOptions for the others."""
+    base = RealtimeOptions()
+    horizon = f"s = {cfg.rtc_horizon}" if cfg.rtc_horizon else "s = half the chunk"
+    every = {
+        "async": f"async threshold {base.async_threshold:g} of the chunk, {base.aggregator}",
+        "ensemble": f"ensemble m {base.ensemble_m:g}",
+        "bid": f"bid {cfg.bid_samples} samples",
+        "rtc": f"rtc {horizon} (never below the delay), {cfg.rtc_method}",
+    }
+    parts = [text for name, text in every.items() if name in cfg.strategies]
+    return f"Strategy settings: {'; '.join(parts)}." if parts else ""
+
+
 def write_results(cfg: StudyConfig, stats: list[dict[str, Any]], model: dict[str, Any]) -> None:
     from xil_cli.record import git_commit
 
@@ -252,6 +288,7 @@ def write_results(cfg: StudyConfig, stats: list[dict[str, Any]], model: dict[str
         "strategy at 0 ms. Jumps (from the first motion on): "
         "L2 norm of a_t - a_{t-1} over the arm dims (holds included); jerk: RMS second "
         "difference / period².",
+        settings_text(cfg),
         "",
         *table(stats, cfg),
         "",
