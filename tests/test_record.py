@@ -22,8 +22,9 @@ LIBERO_SPATIAL_MODEL = ROOT / "models" / "libero-spatial-state-beso"
 # ONNX export (`xil export`, served by onnxruntime) on the test seeds. LIBERO-Object: all 500
 # official init states in torch and from its ONNX export, and init states 0-9 of every task in
 # torch (the first look, before the full run). LIBERO-Spatial: all 500 official init states in
-# torch.
+# torch and from its ONNX export.
 LIBERO_OBJECT = {"suite": "libero_object", "tasks": ""}
+LIBERO_SPATIAL = {"suite": "libero_spatial", "tasks": ""}
 SHIPPED_EVALUATIONS: dict[Path, dict[str, tuple[dict[str, object], int, str]]] = {
     SHIPPED_MODEL: {
         "test": ({"seed_start": 100_000}, 50, "torch"),
@@ -36,7 +37,8 @@ SHIPPED_EVALUATIONS: dict[Path, dict[str, tuple[dict[str, object], int, str]]] =
         "official_init0-9": ({**LIBERO_OBJECT, "init_states": "0-9"}, 100, "torch"),
     },
     LIBERO_SPATIAL_MODEL: {
-        "official": ({"suite": "libero_spatial", "tasks": "", "init_states": ""}, 500, "torch"),
+        "official": ({**LIBERO_SPATIAL, "init_states": ""}, 500, "torch"),
+        "onnx_official": ({**LIBERO_SPATIAL, "init_states": ""}, 500, "onnxruntime"),
     },
 }
 
