@@ -16,13 +16,14 @@ from xil_server.checkpoint import load_checkpoint, load_meta
 
 LIBERO_MODEL = ROOT / "models" / "libero-object-state-beso"
 LIBERO_SPATIAL_MODEL = ROOT / "models" / "libero-spatial-state-beso"
+DOOR_MODEL = ROOT / "models" / "door-state-beso"
 
 # Each shipped model's records: record name -> (the fields that say what was evaluated,
 # episodes, runtime). Lift: 50 test seeds from 100000, 50 validation seeds from 200000, and its
 # ONNX export (`xil export`, served by onnxruntime) on the test seeds. LIBERO-Object: all 500
 # official init states in torch and from its ONNX export, and init states 0-9 of every task in
 # torch (the first look, before the full run). LIBERO-Spatial: all 500 official init states in
-# torch and from its ONNX export.
+# torch and from its ONNX export. Door: 50 test seeds from 100000.
 LIBERO_OBJECT = {"suite": "libero_object", "tasks": ""}
 LIBERO_SPATIAL = {"suite": "libero_spatial", "tasks": ""}
 SHIPPED_EVALUATIONS: dict[Path, dict[str, tuple[dict[str, object], int, str]]] = {
@@ -40,6 +41,7 @@ SHIPPED_EVALUATIONS: dict[Path, dict[str, tuple[dict[str, object], int, str]]] =
         "official": ({**LIBERO_SPATIAL, "init_states": ""}, 500, "torch"),
         "onnx_official": ({**LIBERO_SPATIAL, "init_states": ""}, 500, "onnxruntime"),
     },
+    DOOR_MODEL: {"test": ({"task": "Door", "seed_start": 100_000}, 50, "torch")},
 }
 
 
