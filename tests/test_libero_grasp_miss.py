@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.libero.grasp_miss import Episode, table, target_slot
+from clients.libero.grasp_miss import Outcome, table, target_slot
 
 LAYOUT = ("akita_black_bowl", "akita_black_bowl", "cookies", "plate")
 
@@ -43,8 +43,8 @@ def test_a_kind_not_in_the_layout_is_refused_with_the_kinds() -> None:
 
 def test_table_medians_and_counts_per_task() -> None:
     def row(task: int, success: bool, miss: float | None, other: bool | None = False,
-            lifted: bool = False, held: bool = False) -> Episode:  # fmt: skip
-        return Episode(task, success, miss, other, lifted, held)
+            lifted: bool = False, held: bool = False) -> Outcome:  # fmt: skip
+        return Outcome(task, success, miss, other, lifted, held)
 
     rows = [row(2, True, 1.0, lifted=True), row(2, True, 2.0, lifted=True),
             row(2, False, 3.0, other=True), row(2, False, 1.5, lifted=True, held=True),

@@ -86,9 +86,9 @@ def run_cell(cfg: StudyConfig, target: str, strategy: str, latency: float) -> di
     rt = cfg.options(strategy, latency)
     stored, wanted = cell.get("realtime"), asdict(rt)
     if stored is not None and stored != wanted:
-        changed = sorted(k for k in wanted if stored.get(k) != wanted[k])
+        changed = sorted(k for k in {*stored, *wanted} if stored.get(k) != wanted.get(k))
         was = ", ".join(f"{k} {stored.get(k)!r}" for k in changed)
-        now = ", ".join(f"{k} {wanted[k]!r}" for k in changed)
+        now = ", ".join(f"{k} {wanted.get(k)!r}" for k in changed)
         raise ValueError(
             f"{path} was run with {was}, not {now}: its episodes cannot be topped up with "
             "these options (use another --out)"
@@ -253,18 +253,21 @@ def run_study(cfg: StudyConfig, progress: bool = True) -> list[dict[str, Any]]:
     return stats
 
 
+# What the table says of each strategy's options (sync has none).
+_DESCRIBE = {
+    "async": lambda rt: f"async threshold {rt.async_threshold:g} of the chunk, {rt.aggregator}",
+    "ensemble": lambda rt: f"ensemble m {rt.ensemble_m:g}",
+    "bid": lambda rt: f"bid {rt.bid_samples} samples",
+    "rtc": lambda rt: (
+        f"rtc s = {rt.rtc_horizon or 'half the chunk'} (never below the delay), {rt.rtc_method}"
+    ),
+}
+
+
 def settings_text(cfg: StudyConfig) -> str:
-    """The settings of the study's strategies: its own for bid and rtc, the defaults of
-    RealtimeOptions for the others."""
-    base = RealtimeOptions()
-    horizon = f"s = {cfg.rtc_horizon}" if cfg.rtc_horizon else "s = half the chunk"
-    every = {
-        "async": f"async threshold {base.async_threshold:g} of the chunk, {base.aggregator}",
-        "ensemble": f"ensemble m {base.ensemble_m:g}",
-        "bid": f"bid {cfg.bid_samples} samples",
-        "rtc": f"rtc {horizon} (never below the delay), {cfg.rtc_method}",
-    }
-    parts = [text for name, text in every.items() if name in cfg.strategies]
+    """The settings the study's strategies run with: each described from the options its
+    cells get (``StudyConfig.options``)."""
+    parts = [_DESCRIBE[s](cfg.options(s, 0)) for s in cfg.strategies if s in _DESCRIBE]
     return f"Strategy settings: {'; '.join(parts)}." if parts else ""
 
 

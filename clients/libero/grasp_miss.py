@@ -55,16 +55,18 @@ def _target(suite: str, task: int) -> str:
 
 
 @cache
-def _env(suite: str, task: int) -> Any:
-    return ls.make_env(ls.task(suite, task), (), (), ls.HORIZONS[suite])
+def _env(suite: str, task: int) -> tuple[Any, np.ndarray]:
+    """The task's LIBERO environment (no cameras) and its official init states, read once."""
+    spec = ls.task(suite, task)
+    return ls.make_env(spec, (), (), ls.HORIZONS[suite]), spec.init_states()
 
 
 def _init_position(suite: str, task: int, init_state: int) -> np.ndarray:
     """The target's position in official init state ``init_state`` (the scene as set, before
     the evaluation's settle steps: the objects rest there already)."""
-    env = _env(suite, task)
+    env, states = _env(suite, task)
     env.reset()
-    obs = env.set_init_state(ls.task(suite, task).init_states()[init_state])
+    obs = env.set_init_state(states[init_state])
     return np.asarray(obs[_target(suite, task) + "_pos"])
 
 
@@ -80,7 +82,7 @@ LIFTED_M = 0.05
 
 
 @dataclass(frozen=True)
-class Episode:
+class Outcome:
     """One recording's outcome: its task and success, the horizontal miss (cm) when the
     gripper first closed and whether it was nearer another object of the target's kind then
     (both None if it never closed), whether the target was ever lifted and whether it was
@@ -94,7 +96,7 @@ class Episode:
     held_at_end: bool
 
 
-def episode(path: Path, suite: str) -> Episode:
+def outcome(path: Path, suite: str) -> Outcome:
     rec = recording.read(path)
     if rec.footer is None:
         raise ValueError(f"{path}: no footer, the episode did not finish")
@@ -108,7 +110,7 @@ def episode(path: Path, suite: str) -> Episode:
     success, lifted, held = bool(rec.footer["success"]), rise.max() > LIFTED_M, rise[-1] > LIFTED_M
     closed = [i for i, f in enumerate(rec.frames) if (f.executed[:, -1] > 0).any()]
     if not closed or closed[0] + 1 >= len(rec.frames):
-        return Episode(task, success, None, None, bool(lifted), bool(held))
+        return Outcome(task, success, None, None, bool(lifted), bool(held))
     after = closed[0] + 1
     eef = rec.frames[after].observations[ls.EEF_POS][:2]
     gaps = {
@@ -117,10 +119,10 @@ def episode(path: Path, suite: str) -> Episode:
         if k == kind
     }
     other = min(gaps, key=gaps.__getitem__) != slot
-    return Episode(task, success, 100 * gaps[slot], other, bool(lifted), bool(held))
+    return Outcome(task, success, 100 * gaps[slot], other, bool(lifted), bool(held))
 
 
-def table(rows: list[Episode]) -> list[str]:
+def table(rows: list[Outcome]) -> list[str]:
     lines = [
         "| task | episodes | successes | median miss, successes (cm) | median miss, failures "
         "(cm) | failures missing by > 2 cm | failures nearer another of its kind | failures "
@@ -159,7 +161,7 @@ def main(argv: list[str] | None = None) -> None:
     files = sorted(args.recordings.glob("*" + recording.SUFFIX))
     if not files:
         raise SystemExit(f"{args.recordings}: no {recording.SUFFIX} files")
-    rows = [episode(f, args.suite) for f in files]
+    rows = [outcome(f, args.suite) for f in files]
     command = " ".join(["python -m clients.libero.grasp_miss", *(argv or sys.argv[1:])])
     text = [
         f"# Where the gripper closes: {len(files)} recorded {args.suite} episodes",
