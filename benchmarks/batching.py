@@ -1,16 +1,23 @@
-"""Dynamic batching on vs off, interleaved: concurrent clients, alternating windows.
+"""Dynamic batching off, per request and per step, interleaved: concurrent clients with
+mixed step counts, alternating windows.
 
-Starts ``xil serve`` twice for the same model, both up for the whole run, with one runtime
-thread each (``--threads 1``; a second thread only competes with the other server and the
-clients for the cores): one with ``--max-batch-size 16`` (on), one with ``1`` (off). Then
+Starts ``xil serve`` three times for the same model, all up for the whole run, with one
+runtime thread each (``--threads 1``; a second thread only competes with the other servers
+and the clients for the cores): ``off`` (``--max-batch-size 1``), ``request``
+(``--max-batch-size 16``, the default mode: a batch is requests of one step count, run start
+to end, step counts taking turns) and ``step`` (``--max-batch-size 16 --batching step``:
+requests join the running batch at its next denoising step, any step count). Then
 ``--clients`` threads send ``Predict`` back to back to whichever server the current window
-names; windows alternate on, off, on, off, ... (``--windows`` of ``--window-s`` each), and
-between two windows the clients drain (no request in flight) before the next one starts, so
-every window starts clean and a slow spell of the machine hits both modes alike. Reports
-throughput, p50 and p99 per mode over its windows and the throughput ratio. Prints a table
-and, last, one JSON line (also written to results/benchmarks/batching.json).
+names, client i with denoising steps ``STEPS[i % len(STEPS)]`` (``--steps``, default
+2,4,8,16: users choose the step count per request); windows cycle off, request, step, ...
+(``--windows`` of ``--window-s`` each), and between two windows the clients drain (no request
+in flight) before the next one starts, so every window starts clean and a slow spell of the
+machine hits every mode alike. Reports throughput, p50 and p99 per mode and per step count
+over its windows, and the ratios. Prints a table and, last, one JSON line (also written to
+results/benchmarks/batching.json).
 
-    python -m benchmarks.batching [--model DIR] [--clients 16] [--windows 10] [--window-s 2]
+    python -m benchmarks.batching [--model DIR] [--clients 16] [--windows 12] [--window-s 2]
+        [--steps 2,4,8,16]
 """
 
 from __future__ import annotations
@@ -25,8 +32,12 @@ from clients.client import PolicyClient
 from xil_server.runtime.engine import example_observations, load_engine
 from xil_server.serving.server import default_model_dir
 
-MODES = ("on", "off")
-BATCH = {"on": 16, "off": 1}
+MODES = ("off", "request", "step")
+SERVE_ARGS = {
+    "off": ["--max-batch-size", "1"],
+    "request": ["--max-batch-size", "16", "--batching", "request"],
+    "step": ["--max-batch-size", "16", "--batching", "step"],
+}
 
 
 class Windows:
@@ -58,26 +69,26 @@ class Windows:
 
 
 def run(
-    model: Path, clients: int, windows: int, window_s: float, threads: int
+    model: Path, clients: int, windows: int, window_s: float, threads: int, steps: list[int]
 ) -> dict[str, dict[str, float]]:
     engine = load_engine(model, threads=1)
     frame = {k: v[0] for k, v in example_observations(engine.meta, engine.normalizer, 1).items()}
     servers = {
-        mode: start_server(
-            ["--model", str(model), "--threads", str(threads), "--max-batch-size", str(BATCH[mode])]
-        )
+        mode: start_server(["--model", str(model), "--threads", str(threads), *SERVE_ARGS[mode]])
         for mode in MODES
     }
     state = Windows()
-    latencies: dict[str, list[float]] = {mode: [] for mode in MODES}
+    # (steps, ms) of every answered request, per mode
+    latencies: dict[str, list[tuple[int, float]]] = {mode: [] for mode in MODES}
     errors = dict.fromkeys(MODES, 0)
     done = threading.Event()
     record = threading.Lock()
 
     def client_loop(i: int) -> None:
+        n_steps = steps[i % len(steps)]
         conns = {mode: PolicyClient(target) for mode, (_, target) in servers.items()}
         for conn in conns.values():
-            conn.predict(frame)  # connect and warm up
+            conn.predict(frame, steps=n_steps)  # connect and warm up
         while not done.is_set():
             mode = state.begin()
             if mode is None:
@@ -85,9 +96,9 @@ def run(
                 continue
             t0 = time.perf_counter()
             try:
-                conns[mode].predict(frame, seed=i)
+                conns[mode].predict(frame, steps=n_steps, seed=i)
                 with record:
-                    latencies[mode].append((time.perf_counter() - t0) * 1e3)
+                    latencies[mode].append((n_steps, (time.perf_counter() - t0) * 1e3))
             except Exception:
                 with record:
                     errors[mode] += 1
@@ -103,7 +114,7 @@ def run(
             w.start()
         time.sleep(2.0)  # every client connected and warmed up
         for window in range(windows):
-            mode = MODES[window % 2]
+            mode = MODES[window % len(MODES)]
             t0 = time.perf_counter()
             state.mode = mode
             time.sleep(window_s)
@@ -115,46 +126,70 @@ def run(
             w.join()
         for proc, _ in servers.values():
             stop_server(proc)
-    return {
-        mode: {
-            "throughput_rps": len(latencies[mode]) / elapsed[mode],
-            "requests": len(latencies[mode]),
-            "seconds": round(elapsed[mode], 3),
-            "errors": errors[mode],
-            **percentiles(latencies[mode]),
-        }
-        for mode in MODES
+    return {mode: summary(latencies[mode], elapsed[mode], errors[mode], steps) for mode in MODES}
+
+
+def summary(
+    latencies: list[tuple[int, float]], seconds: float, errors: int, steps: list[int]
+) -> dict[str, float]:
+    """Throughput and percentiles over all requests of a mode, and p50 / p99 per step count."""
+    out: dict[str, float] = {
+        "throughput_rps": len(latencies) / seconds,
+        "requests": len(latencies),
+        "seconds": round(seconds, 3),
+        "errors": errors,
+        **percentiles([ms for _, ms in latencies]),
     }
+    for n in sorted(set(steps)):
+        of_n = [ms for s, ms in latencies if s == n]
+        if of_n:
+            p = percentiles(of_n)
+            out[f"steps{n}_p50"], out[f"steps{n}_p99"] = p["p50"], p["p99"]
+    return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--model", type=Path, default=default_model_dir())
     parser.add_argument("--clients", type=int, default=16)
-    parser.add_argument("--windows", type=int, default=10, help="alternating on/off windows")
+    parser.add_argument("--windows", type=int, default=12, help="windows, cycling the modes")
     parser.add_argument("--window-s", type=float, default=2.0, help="seconds per window")
     parser.add_argument("--threads", type=int, default=1, help="runtime threads per server")
+    parser.add_argument("--steps", default="2,4,8,16", help="step counts, client i the i-th")
     args = parser.parse_args()
+    steps = [int(s) for s in args.steps.split(",")]
 
-    r = run(args.model, args.clients, args.windows, args.window_s, args.threads)
-    ratio = r["on"]["throughput_rps"] / r["off"]["throughput_rps"]
+    r = run(args.model, args.clients, args.windows, args.window_s, args.threads, steps)
     print(
-        f"{args.model.name}: {args.clients} clients, {args.windows} windows of "
-        f"{args.window_s:g} s alternating on/off, {args.threads} thread(s) per server"
+        f"{args.model.name}: {args.clients} clients with steps {args.steps}, {args.windows} "
+        f"windows of {args.window_s:g} s cycling {', '.join(MODES)}, {args.threads} thread(s) "
+        "per server"
     )
     for mode in MODES:
         m = r[mode]
-        print(f"  batching {mode:<3}  {m['throughput_rps']:8.1f} req/s   p50 {m['p50']:8.2f} ms   "
-              f"p99 {m['p99']:8.2f} ms   errors {m['errors']:.0f}")  # fmt: skip
-    print(f"  throughput ratio (on / off) {ratio:.2f}")
+        per = "  ".join(
+            f"{n}: {m.get(f'steps{n}_p50', float('nan')):.1f}" for n in sorted(set(steps))
+        )
+        print(f"  {mode:<8} {m['throughput_rps']:8.1f} req/s   p50 {m['p50']:8.2f} ms   "
+              f"p99 {m['p99']:8.2f} ms   errors {m['errors']:.0f}   p50 by steps {per}")  # fmt: skip
+    ratios = {
+        "throughput_request_over_off_ratio": r["request"]["throughput_rps"] / r["off"]["throughput_rps"],
+        "throughput_step_over_request_ratio": r["step"]["throughput_rps"] / r["request"]["throughput_rps"],
+        "p50_step_over_request_ratio": r["step"]["p50"] / r["request"]["p50"],
+        "p99_step_over_request_ratio": r["step"]["p99"] / r["request"]["p99"],
+        **{f"{mode}_p99_over_p50_ratio": r[mode]["p99"] / r[mode]["p50"] for mode in MODES},
+    }  # fmt: skip
+    for key, value in ratios.items():
+        print(f"  {key} {value:.3f}")
     result: dict[str, object] = {
         "model": args.model.name,
         "clients": args.clients,
         "windows": args.windows,
         "window_s": args.window_s,
         "threads": args.threads,
+        "steps": steps,
         **{f"{mode}_{k}": round(v, 3) for mode in MODES for k, v in r[mode].items()},
-        "throughput_on_over_off_ratio": round(ratio, 3),
+        **{k: round(v, 3) for k, v in ratios.items()},
     }
     write_result("batching", result)
 

@@ -72,6 +72,7 @@ SERVE_FLAGS = {
     "compile": "compile",
     "max_batch_size": "batching.max_batch_size",
     "max_wait_ms": "batching.max_wait_ms",
+    "batching": "batching.mode",
     "max_sessions": "sessions.max_sessions",
     "idle_timeout_s": "sessions.idle_timeout_s",
     "max_message_bytes": "max_message_bytes",
@@ -495,6 +496,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--max-batch-size", type=int, help="dynamic batching; 1 turns it off")
     p.add_argument("--max-wait-ms", type=float, help="how long a batch waits to fill (default 0)")
+    p.add_argument(
+        "--batching",
+        choices=("request", "step"),
+        help="request (default): a batch runs start to end; step: requests join a running "
+        "batch at its next denoising step",
+    )
     p.add_argument("--max-sessions", type=int, help="concurrent StreamActions sessions")
     p.add_argument("--idle-timeout-s", type=float, help="close sessions silent this long")
     p.add_argument("--max-message-bytes", type=int, help="gRPC message limit, both directions")

@@ -18,7 +18,7 @@ noise comes from each request's own generator. This module imports no torch.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from typing import Any
@@ -79,7 +79,14 @@ class SamplingPlan:
     def coefficients32(self) -> dict[str, np.ndarray]:
         """The per-step coefficients as float32 (S,), converted once per plan (make_plan
         caches plans, so once per step count), not on every request."""
-        return {name: getattr(self, name).astype(np.float32) for name in _COEFFICIENTS}
+        return {name: getattr(self, name).astype(np.float32) for name in COEFFICIENTS}
+
+    @cached_property
+    def per_step(self) -> tuple[dict[str, np.float32], ...]:
+        """Step i's float32 coefficients by name (what :func:`estimate_x0` and
+        :func:`next_x` take), once per plan."""
+        c = self.coefficients32
+        return tuple({name: c[name][i] for name in COEFFICIENTS} for i in range(self.steps))
 
 
 # --------------------------------------------------------------------------- BESO / EDM
@@ -282,7 +289,6 @@ def run_plan(
     ``inpaint``: real-time chunking prefixes per row (:mod:`xil_server.rtc`); guided rows
     need ``denoise_vjp``, the denoiser with its vector-Jacobian product w.r.t. x_in.
     """
-    c = plan.coefficients32
     z0 = noise()
     box = _like(z0, x0_box(plan, bounds))
     x = np.float32(plan.init_scale) * z0
@@ -291,30 +297,44 @@ def run_plan(
         raise ValueError("this head does not sample, so it cannot inpaint a prefix")
     if guided and denoise_vjp is None:
         raise ValueError("guided inpainting needs the denoiser's vector-Jacobian product")
-    for i in range(plan.steps):
+    for i, c in enumerate(plan.per_step):
         level = _levels(z0, batch, plan.noise_level[i])
         if inpaint is not None and inpaint.hard:
             x = _overwrite(x, inpaint, plan, i, z0)
-        x_in = c["input_scale"][i] * x
+        x_in = c["input_scale"] * x
         if guided and _network_term(plan, i) >= VJP_NEGLIGIBLE:
             assert denoise_vjp is not None
             pred, vjp = denoise_vjp(x_in, level)
         else:
             pred, vjp = denoise(x_in, level), _no_vjp
-        x0 = c["x0_from_x"][i] * x + c["x0_from_pred"][i] * pred
-        if box is not None:
-            x0 = _clip(x0, box)
+        x0 = estimate_x0(c, x, pred, box)
         if guided:
             assert inpaint is not None
             x0 = x0 + _guidance(inpaint, plan, i, x0, vjp)
             if box is not None:
                 x0 = _clip(x0, box)
-        x = c["next_from_x"][i] * x + c["next_from_x0"][i] * x0
+        x = next_x(c, x, x0)
         if plan.noise_coef[i] > 0:
-            x = x + c["noise_coef"][i] * noise()
+            x = x + c["noise_coef"] * noise()
     if inpaint is not None and inpaint.hard:
         x = np.where(inpaint.frozen, inpaint.target, x)
     return x
+
+
+# One step's arithmetic, shared by run_plan (c: step i's float32 scalars, for every row) and
+# step-level batching (xil_server.stepping; c: (B, 1, 1) arrays, each row at its own step).
+Coefficients = Mapping[str, Any]
+
+
+def estimate_x0(c: Coefficients, x: Any, pred: Any, box: tuple[Any, Any] | None) -> Any:
+    """The clean-action estimate from (x, prediction), clipped to ``box`` if the plan clips."""
+    x0 = c["x0_from_x"] * x + c["x0_from_pred"] * pred
+    return x0 if box is None else _clip(x0, box)
+
+
+def next_x(c: Coefficients, x: Any, x0: Any) -> Any:
+    """The move between x and x0, before the step's fresh noise (``noise_coef * z``)."""
+    return c["next_from_x"] * x + c["next_from_x0"] * x0
 
 
 # The loop runs on whatever arrays the noise source returns: numpy, or torch tensors on the
@@ -398,7 +418,7 @@ def _guidance(
     return np.float32(plan.noise_std[i] * weight) * g
 
 
-_COEFFICIENTS = (
+COEFFICIENTS = (
     "input_scale",
     "x0_from_x",
     "x0_from_pred",

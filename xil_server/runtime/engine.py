@@ -34,6 +34,7 @@ from xil_server.samplers import (
     run_plan,
     step_range,
 )
+from xil_server.stepping import Flight
 
 
 class Runtime(Protocol):
@@ -47,6 +48,11 @@ class Runtime(Protocol):
 
     def embed_language(self, ids: np.ndarray) -> np.ndarray:
         """Instruction token ids (B, ...) int64 -> language embedding (B, D) float32."""
+
+    def join(self, contexts: Sequence[Any]) -> Any:
+        """Contexts of ``encode`` -> one context of all their rows, in order (step-level
+        batching: rows encoded at different times share a denoiser call). A context also
+        takes numpy integer indexing, ``context[idx]``, for the rows at ``idx``."""
 
 
 class GradientRuntime(Runtime, Protocol):
@@ -230,12 +236,36 @@ class PolicyEngine:
             list(rngs) if rngs is not None else [np.random.default_rng() for _ in range(batch)]
         )
         start = time.perf_counter()
-        x = self.sample(obs, n_steps, generators, instructions, prefixes)
-        # Clip to the training range in normalized space (whatever the normalization mode),
-        # then map back and bound to what the spec accepts.
-        actions = self.normalizer.unnormalize_actions(np.clip(x, *self.action_bounds()))
-        actions = np.clip(actions, self.spec.action_low, self.spec.action_high)
+        actions = self.finish(self.sample(obs, n_steps, generators, instructions, prefixes))
         return Prediction(actions, n_steps, (time.perf_counter() - start) * 1e3)
+
+    def finish(self, x: np.ndarray) -> np.ndarray:
+        """Sampled normalized chunks (B, Ta, Da) -> actions: clipped to the training range in
+        normalized space (whatever the normalization mode), mapped back, and bounded to what
+        the spec accepts."""
+        actions = self.normalizer.unnormalize_actions(np.clip(x, *self.action_bounds()))
+        return np.clip(actions, self.spec.action_low, self.spec.action_high)
+
+    # ---------------------------------------------------------- step-level batching
+
+    def board(
+        self,
+        obs: Mapping[str, np.ndarray],
+        steps: Sequence[int],
+        rngs: Sequence[np.random.Generator],
+        tags: Sequence[Any],
+        instructions: Sequence[str] | None = None,
+    ) -> Flight:
+        """Encode new rows (obs (B, T, ...), one step count, generator and tag per row) and
+        start their plans: a :class:`Flight` at step 0, to :meth:`join` one in progress."""
+        plans = [make_plan(self.config.head, self.steps.check(s)) for s in steps]
+        context = self.encode(obs, instructions)
+        shape = (self.config.chunk, self.spec.action_dim)
+        return Flight.board(plans, rngs, tags, context, shape, self.runtime.join)
+
+    def advance(self, flight: Flight) -> Flight:
+        """One denoiser call for every row of ``flight``, each at its own step."""
+        return flight.step(self.runtime.denoise, self.action_bounds())
 
 
 def example_observations(

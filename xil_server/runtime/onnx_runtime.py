@@ -3,7 +3,7 @@ the instruction-embedding graph ``language.onnx``), numpy in and out. Imports no
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -89,6 +89,10 @@ class OnnxRuntime:
                 f"{self.path / LANGUAGE_FILE}: missing (a language model needs it)"
             )
         return session.run(None, {"ids": ids})[0]
+
+    @staticmethod
+    def join(contexts: Sequence[np.ndarray]) -> np.ndarray:
+        return np.concatenate(list(contexts))
 
     def denoise(self, context: np.ndarray, x: np.ndarray, level: np.ndarray) -> np.ndarray:
         feeds = {"context": context, "x": x, "level": level}

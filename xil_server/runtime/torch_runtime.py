@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -157,6 +157,10 @@ class TorchRuntime:
         """x (B, Ta, Da), level (B,) float32 on the model's device -> prediction, there too
         (float32, whatever the policy computes in: the plan's arithmetic is float32)."""
         return self._run_denoiser(context, x, level).float()
+
+    @staticmethod
+    def join(contexts: Sequence[torch.Tensor]) -> torch.Tensor:
+        return torch.cat(list(contexts))
 
     def to_device(self, array: np.ndarray) -> torch.Tensor:
         return to_tensor(array, self.device)

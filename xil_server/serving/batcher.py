@@ -43,6 +43,7 @@ from xil_server.rtc import Prefix
 from xil_server.runtime.engine import PolicyEngine
 from xil_server.serving.metrics import Metrics
 from xil_server.serving.validation import RequestError
+from xil_server.stepping import Flight
 
 log = logging.getLogger("xil.serve")
 RESTART_DELAY_S = 0.1
@@ -51,6 +52,9 @@ RESTART_DELAY_S = 0.1
 # order, so batched rows differ from the row alone by float32 rounding (bit-identity would
 # mean running every row alone). Alone, a seed gives bit-identical actions run to run.
 BATCHED_ATOL = 1e-4
+# request: a batch is requests of one step count, run start to end; step: requests join and
+# leave a running batch between denoising steps (step-level batching).
+MODES = ("request", "step")
 
 
 @dataclass
@@ -69,6 +73,7 @@ class Job:
     instruction: str = ""  # ignored by models without a language encoder
     prefix: Prefix | None = None  # real-time chunking: the previous chunk to continue
     enqueued: float = field(default_factory=time.monotonic)
+    started: float = 0.0  # time.perf_counter() when its model work began (step batching)
     future: Future[Result] = field(default_factory=Future)
 
 
@@ -86,6 +91,7 @@ class Batcher:
         max_wait_ms: float = 0.0,
         max_queue: int = 1024,
         on_health: Callable[[bool], None] = lambda serving: None,
+        mode: str = "request",
     ) -> None:
         self.name = name
         self.engine = engine
@@ -94,6 +100,9 @@ class Batcher:
         self.max_wait_s = max_wait_ms / 1e3
         self.max_queue = max_queue
         self.on_health = on_health
+        if mode not in MODES:
+            raise ValueError(f"batching mode {mode!r}: expected one of {', '.join(MODES)}")
+        self.mode = mode
         self._cond = threading.Condition()
         self._queues: dict[int, deque[Job]] = {}  # by step count
         self._turns: deque[int] = deque()  # step counts with queued work, in turn order
@@ -196,6 +205,9 @@ class Batcher:
             # The batch is taken once the model is ours: what queued behind an inline call
             # (or the previous batch) is one batch.
             with self._run_lock:
+                if self.mode == "step":
+                    self._fly()
+                    continue
                 batch = self._next_batch()
                 if batch is None:
                     return
@@ -209,6 +221,17 @@ class Batcher:
             self._cond.wait_for(lambda: self._closed or self._queued > 0)
             return not self._closed
 
+    def _fill(self, queued: Callable[[], int], oldest: float) -> bool:
+        """Wait (holding ``_cond``) until ``queued()`` reaches max_batch_size or the oldest
+        job has waited max_wait_ms; False once closed."""
+        until = oldest + self.max_wait_s
+        while queued() < self.max_batch_size and not self._closed:
+            wait = until - time.monotonic()
+            if wait <= 0:
+                break
+            self._cond.wait(timeout=wait)
+        return not self._closed
+
     def _next_batch(self) -> list[Job] | None:
         """Up to max_batch_size jobs of the step count whose turn it is; None once closed.
         Only the worker takes jobs out of the queue, so after _wait_for_work one is there."""
@@ -217,13 +240,7 @@ class Batcher:
                 return None
             steps = self._turns[0]
             queue = self._queues[steps]
-            until = queue[0].enqueued + self.max_wait_s
-            while len(queue) < self.max_batch_size and not self._closed:
-                wait = until - time.monotonic()
-                if wait <= 0:
-                    break
-                self._cond.wait(timeout=wait)
-            if self._closed:
+            if not self._fill(lambda: len(queue), queue[0].enqueued):
                 return None
             batch = [queue.popleft() for _ in range(min(len(queue), self.max_batch_size))]
             self._queued -= len(batch)
@@ -233,6 +250,140 @@ class Batcher:
             else:
                 del self._queues[steps]
             return batch
+
+    # ------------------------------------------------------------------ step-level batching
+
+    def _fly(self) -> None:
+        """Step-level batching (``mode="step"``): the worker keeps one flight of rows, each
+        at its own step of its own plan, and makes one denoiser call per step for all of
+        them. Between two steps, queued requests board (oldest first, any step count, up to
+        max_batch_size rows in flight), rows whose plan is done are delivered, and rows
+        whose deadline passed are failed. Returns when nothing is in flight or queued."""
+        flight: Flight | None = None
+        first = True
+        while True:
+            room = self.max_batch_size - (len(flight) if flight is not None else 0)
+            jobs = self._board_jobs(room, wait=first)
+            first = False
+            if jobs is None:  # closed: what is in flight fails with the pending jobs
+                for job in self._flight_jobs(flight):
+                    fail(job, unavailable(f"model {self.name!r} is shutting down: retry elsewhere"))  # fmt: skip
+                return
+            live = self._live(jobs)
+            for job in (j for j in live if j.prefix is not None):
+                self._run(job.steps, [job])  # a real-time chunking prefix: its whole plan, alone
+            boarding = self._board([j for j in live if j.prefix is None])
+            flight = boarding if flight is None else flight.join(boarding)
+            if flight is None or not len(flight):
+                self._in_hand = []
+                return
+            self._in_hand = self._flight_jobs(flight)
+            flight = self._land(self._step(self._expire(flight)))
+
+    def _board_jobs(self, room: int, wait: bool) -> list[Job] | None:
+        """Up to ``room`` queued jobs, oldest first across step counts (None once closed);
+        with ``wait`` (an empty flight), first wait max_wait_ms for the batch to fill."""
+        with self._cond:
+            if wait and self._queued:
+                oldest = min(q[0].enqueued for q in self._queues.values())
+                if not self._fill(lambda: self._queued, oldest):
+                    return None
+            if self._closed:
+                return None
+            jobs: list[Job] = []
+            while len(jobs) < room and self._queued:
+                steps = min(self._queues, key=lambda s: self._queues[s][0].enqueued)
+                queue = self._queues[steps]
+                jobs.append(queue.popleft())
+                self._queued -= 1
+                if not queue:
+                    del self._queues[steps]
+                    self._turns.remove(steps)
+            return jobs
+
+    def _board(self, jobs: list[Job]) -> Flight | None:
+        """Encode ``jobs`` into new rows (one encode call; alone, row by row, if it fails)."""
+        if not jobs:
+            return None
+        try:
+            return self._encode(jobs)
+        except Exception as err:
+            if len(jobs) == 1:
+                fail(jobs[0], self._internal(err))
+                return None
+        rows: Flight | None = None
+        for job in jobs:
+            try:
+                one = self._encode([job])
+            except Exception as row_err:
+                fail(job, self._internal(row_err))
+                continue
+            rows = one if rows is None else rows.join(one)
+        return rows
+
+    def _encode(self, jobs: list[Job]) -> Flight:
+        obs = {k: np.concatenate([j.window[k] for j in jobs]) for k in jobs[0].window}
+        now = time.perf_counter()
+        for job in jobs:
+            job.started = now
+        return self.engine.board(
+            obs, [j.steps for j in jobs], [j.rng for j in jobs], jobs,
+            [j.instruction for j in jobs],
+        )  # fmt: skip
+
+    def _step(self, flight: Flight) -> Flight | None:
+        """One step of every row; if the call fails, each row again alone, so a row that
+        fails alone fails (INTERNAL) and the others go on."""
+        try:
+            stepped = self.engine.advance(flight)
+            self._batch_size.observe(len(flight))
+            return stepped
+        except Exception as err:
+            if len(flight) == 1:
+                fail(flight.rows[0].tag, self._internal(err))
+                return None
+        out: Flight | None = None
+        for i in range(len(flight)):
+            row = flight.take([i])
+            try:
+                one = self.engine.advance(row)
+            except Exception as row_err:
+                fail(row.rows[0].tag, self._internal(row_err))
+                continue
+            self._batch_size.observe(1)
+            out = one if out is None else out.join(one)
+        return out
+
+    def _expire(self, flight: Flight) -> Flight:
+        """Fail and drop the rows whose deadline passed (their RPC has ended)."""
+        now = time.monotonic()
+        late = [i for i, r in enumerate(flight.rows) if _past(r.tag.deadline, now)]
+        for i in late:
+            fail(flight.rows[i].tag, RequestError(
+                grpc.StatusCode.DEADLINE_EXCEEDED,
+                f"deadline passed while model {self.name!r} ran the request",
+            ))  # fmt: skip
+        if not late:
+            return flight
+        return flight.take([i for i in range(len(flight)) if i not in set(late)])
+
+    def _land(self, flight: Flight | None) -> Flight | None:
+        """Deliver every row whose plan is done (actions checked finite); the rest fly on."""
+        if flight is None:
+            return None
+        landed, rest = flight.landed()
+        if landed:
+            jobs = [job for job, _ in landed]
+            actions = self.engine.finish(np.stack([x for _, x in landed]))
+            now = time.perf_counter()
+            for job in jobs:
+                self._inference_time.observe(now - job.started)
+            self._deliver_rows(jobs, actions, [(now - j.started) * 1e3 for j in jobs], len(flight))
+        return rest
+
+    @staticmethod
+    def _flight_jobs(flight: Flight | None) -> list[Job]:
+        return [] if flight is None else [r.tag for r in flight.rows]
 
     def _live(self, jobs: list[Job]) -> list[Job]:
         """Jobs still wanted: not cancelled by their client, deadline not passed."""
@@ -280,10 +431,17 @@ class Batcher:
 
     def _deliver(self, jobs: list[Job], pred: tuple[np.ndarray, float]) -> None:
         actions, inference_ms = pred
+        self._deliver_rows(jobs, actions, [inference_ms] * len(jobs), len(jobs))
+
+    def _deliver_rows(
+        self, jobs: list[Job], actions: np.ndarray, inference_ms: list[float], batch: int
+    ) -> None:
+        """Each job its actions (B, Ta, Da) row, or INTERNAL if any of its values is not
+        finite; ``batch``: how many rows shared the model call(s)."""
         finite = np.isfinite(actions.reshape(len(jobs), -1)).all(axis=1)
         for i, job in enumerate(jobs):
             if finite[i]:
-                job.future.set_result(Result(actions[i], inference_ms, len(jobs)))
+                job.future.set_result(Result(actions[i], inference_ms[i], batch))
                 continue
             self._nonfinite.inc()
             bad = int((~np.isfinite(actions[i])).sum())
@@ -300,6 +458,10 @@ class Batcher:
         return RequestError(
             grpc.StatusCode.INTERNAL, f"model {self.name!r} failed on this request: {err}"
         )
+
+
+def _past(deadline: float | None, now: float) -> bool:
+    return deadline is not None and now > deadline
 
 
 def fail(job: Job, err: Exception) -> None:

@@ -647,6 +647,7 @@ class PolicyServer:
             batching.max_wait_ms,
             batching.max_queue,
             on_health,
+            batching.mode,
         )
         return ModelHandle(name, engine, batcher)
 

@@ -1,0 +1,142 @@
+"""Step-level (continuous) batching: requests at different steps of their own sampling plans
+share one denoiser call per step.
+
+A :class:`Flight` holds the rows in flight: each row's plan (its own step count), the step it
+is at, its generator, its current x and its encoded context. :meth:`Flight.step` makes one
+denoiser call for every row, each at its own noise level and with its own step's
+coefficients ((B, 1, 1) arrays), through the same step arithmetic as :func:`run_plan`
+(:func:`estimate_x0`, :func:`next_x`). Rows join (:meth:`Flight.join`) between steps and leave
+when their plan is done (:meth:`Flight.landed`), so a request waits for the next step of the
+batch in progress, not for the whole batch.
+
+Each row draws its noise from its own generator in :func:`run_plan`'s order (z_0 when it
+joins, then one draw after each step whose noise coefficient is nonzero; a row at a step
+without noise draws nothing), so a seeded request gets the same actions alone, batched with
+whole requests or stepped beside rows at other steps, to float32 rounding.
+
+x lives on the host (numpy); the context stays whatever the runtime's ``encode`` returns
+(a torch tensor on the model's device, or a numpy array) and is joined and sliced by the
+runtime. Imports no torch. Real-time chunking prefixes are not stepped here: a request with a
+prefix runs its whole plan (:func:`run_plan`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from xil_server.samplers import (
+    COEFFICIENTS,
+    Bounds,
+    SamplingPlan,
+    estimate_x0,
+    next_x,
+    x0_box,
+)
+
+# context (B, ...), x_in (B, Ta, Da) float32, level (B,) float32 -> prediction (B, Ta, Da)
+ContextDenoise = Callable[[Any, np.ndarray, np.ndarray], np.ndarray]
+Join = Callable[[Sequence[Any]], Any]  # contexts -> one context, rows in order
+
+
+@dataclass
+class Row:
+    plan: SamplingPlan
+    rng: np.random.Generator
+    tag: Any  # the caller's handle of the request (the batcher's job)
+    step: int = 0
+
+    @property
+    def done(self) -> bool:
+        return self.step == self.plan.steps
+
+
+class Flight:
+    """Rows in flight: ``x`` (B, Ta, Da) float32, ``context`` (B, ...), one :class:`Row` each.
+    Immutable in use: every method returns a new Flight, so a step that fails leaves the
+    flight as it was (and its rows can be retried one by one)."""
+
+    def __init__(self, rows: list[Row], x: np.ndarray, context: Any, join: Join) -> None:
+        if len(rows) != len(x):
+            raise ValueError(f"{len(rows)} rows for x of batch {len(x)}")
+        self.rows = rows
+        self.x = x
+        self.context = context
+        self._join = join
+
+    @classmethod
+    def board(
+        cls,
+        plans: Sequence[SamplingPlan],
+        rngs: Sequence[np.random.Generator],
+        tags: Sequence[Any],
+        context: Any,
+        shape: tuple[int, int],
+        join: Join,
+    ) -> Flight:
+        """New rows at step 0: x = init_scale * z_0, z_0 from each row's generator."""
+        z0 = np.stack([rng.standard_normal(shape, dtype=np.float32) for rng in rngs])
+        init = np.array([p.init_scale for p in plans], np.float32)[:, None, None]
+        rows = [Row(p, g, t) for p, g, t in zip(plans, rngs, tags, strict=True)]
+        return cls(rows, init * z0, context, join)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def join(self, other: Flight | None) -> Flight:
+        if other is None or not other.rows:
+            return self
+        if not self.rows:
+            return other
+        x = np.concatenate([self.x, other.x])
+        context = self._join([self.context, other.context])
+        return Flight(self.rows + other.rows, x, context, self._join)
+
+    def take(self, indices: Sequence[int]) -> Flight:
+        """The rows at ``indices``, in that order (their x and context rows with them)."""
+        idx = np.asarray(indices, dtype=np.int64)
+        rows = [self.rows[i] for i in idx]
+        return Flight(rows, self.x[idx], self.context[idx], self._join)
+
+    def step(self, denoise: ContextDenoise, bounds: Bounds | None) -> Flight:
+        """One denoiser call for every row, each at its own step; returns the flight after it
+        (rows advanced by one step, their noise drawn)."""
+        rows = [Row(r.plan, r.rng, r.tag, r.step) for r in self.rows]
+        c = {name: _per_row(rows, name) for name in COEFFICIENTS}
+        level = np.array([r.plan.noise_level[r.step] for r in rows], np.float32)
+        pred = denoise(self.context, c["input_scale"] * self.x, level)
+        x0 = estimate_x0(c, self.x, pred, self._box(bounds))
+        x = next_x(c, self.x, x0)
+        for b, row in enumerate(rows):
+            if row.plan.noise_coef[row.step] > 0:  # the draw run_plan makes after this step
+                z = row.rng.standard_normal(x.shape[1:], dtype=np.float32)
+                x[b] += c["noise_coef"][b, 0, 0] * z
+            row.step += 1
+        return Flight(rows, x, self.context, self._join)
+
+    def _box(self, bounds: Bounds | None) -> tuple[np.ndarray, np.ndarray] | None:
+        """Every row's x0 box: the rows are one model's, so one head and one clip."""
+        boxes = {r.plan.clip for r in self.rows}
+        if len(boxes) != 1:
+            raise ValueError(f"rows of different x0 clips {sorted(map(str, boxes))} in one flight")
+        box = x0_box(self.rows[0].plan, bounds)
+        return None if box is None else (box[0], box[1])
+
+    def landed(self) -> tuple[list[tuple[Any, np.ndarray]], Flight | None]:
+        """(tag, final x (Ta, Da)) of every row whose plan is done, and the rows still in
+        flight (None if none is left)."""
+        done = [i for i, r in enumerate(self.rows) if r.done]
+        if not done:
+            return [], self
+        out = [(self.rows[i].tag, self.x[i]) for i in done]
+        left = [i for i, r in enumerate(self.rows) if not r.done]
+        return out, self.take(left) if left else None
+
+
+def _per_row(rows: Sequence[Row], name: str) -> np.ndarray:
+    """Coefficient ``name`` of every row at its own step, (B, 1, 1) float32."""
+    values = [r.plan.coefficients32[name][r.step] for r in rows]
+    return np.array(values, np.float32).reshape(-1, 1, 1)
