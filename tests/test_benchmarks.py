@@ -44,10 +44,11 @@ def test_runtimes_alternate_which_goes_first(tiny_model: Path, tmp_path: Path) -
 
 
 def test_batching_interleaves_windows_with_both_servers_up(tiny_model: Path) -> None:
-    r = batching.run(tiny_model, clients=3, windows=4, window_s=0.3, threads=1)
-    for mode in ("on", "off"):
+    r = batching.run(tiny_model, clients=3, windows=6, window_s=0.3, threads=1, steps=[1, 3])
+    for mode in batching.MODES:
         assert r[mode]["requests"] > 0 and r[mode]["errors"] == 0, mode
         assert 0.6 <= r[mode]["seconds"] < 1.5, mode  # two windows of 0.3 s each, + drain
+        assert {"steps1_p50", "steps3_p99"} <= set(r[mode]), mode  # per step count
         assert np.isclose(
             r[mode]["throughput_rps"], r[mode]["requests"] / r[mode]["seconds"], rtol=1e-2
         )

@@ -30,7 +30,7 @@ from xil.v1 import policy_pb2 as pb
 from xil.v1 import policy_pb2_grpc as pb_grpc
 from xil_server.checkpoint import WEIGHTS_FILE, CheckpointError, load_checkpoint
 from xil_server.runtime.engine import PolicyEngine, example_observations, load_engine
-from xil_server.serving.batcher import BATCHED_ATOL
+from xil_server.serving.batcher import BATCHED_ATOL, MODES
 from xil_server.serving.config import ConfigError, ServerConfig, load_server_config
 from xil_server.serving.process import spawn_server
 from xil_server.serving.server import SHIPPED_MODEL
@@ -535,9 +535,10 @@ def test_a_crashed_worker_restarts_and_health_says_so(tiny_model: Path) -> None:
 BAD_HINGE = 1234.5  # a row the injected fault refuses
 
 
-def test_one_bad_row_fails_alone(tiny_model: Path) -> None:
+@pytest.mark.parametrize("mode", MODES)
+def test_one_bad_row_fails_alone(tiny_model: Path, mode: str) -> None:
     engine = load_engine(tiny_model)
-    real = engine.predict
+    real = engine.encode  # what both modes run on a batch's rows (request: inside predict)
     sizes: list[int] = []
 
     def picky(obs: Any, *args: Any, **kwargs: Any) -> Any:  # fails any batch holding the row
@@ -546,10 +547,10 @@ def test_one_bad_row_fails_alone(tiny_model: Path) -> None:
             raise ValueError("injected: this row cannot be run")
         return real(obs, *args, **kwargs)
 
-    config = ServerConfig(port=0, batching={"max_batch_size": 8, "max_wait_ms": 300})
-    server = PolicyServer({"tiny": engine}, config).start()
+    batching = {"max_batch_size": 8, "max_wait_ms": 300, "mode": mode}
+    server = PolicyServer({"tiny": engine}, ServerConfig(port=0, batching=batching)).start()
     try:
-        engine.predict = picky  # type: ignore[method-assign]
+        engine.encode = picky  # type: ignore[method-assign]
         bad = observation(SPEC, (2,))
         bad["hinge"] = np.full(2, BAD_HINGE, np.float32)
         results: dict[int, Any] = {}
@@ -571,7 +572,7 @@ def test_one_bad_row_fails_alone(tiny_model: Path) -> None:
         assert all(not isinstance(results[i], PolicyError) for i in (1, 2, 3)), results
         assert max(sizes) > 1  # the bad row was batched with good ones
     finally:
-        engine.predict = real  # type: ignore[method-assign]
+        engine.encode = real  # type: ignore[method-assign]
         server.stop()
 
 
@@ -590,8 +591,11 @@ def test_close_fails_pending_work(slow_engine: PolicyEngine) -> None:
     server.stop()
 
 
-def test_short_requests_do_not_wait_behind_every_long_one(slow_engine: PolicyEngine) -> None:
-    server = slow_server(slow_engine)  # one request per batch
+@pytest.mark.parametrize("mode", MODES)
+def test_short_requests_do_not_wait_behind_every_long_one(
+    slow_engine: PolicyEngine, mode: str
+) -> None:
+    server = slow_server(slow_engine, mode=mode)  # one request per batch (one row in flight)
     done: list[str] = []
     try:
         stub = pb_grpc.PolicyServiceStub(grpc.insecure_channel(server.target))

@@ -186,7 +186,11 @@ def test_typed_contents_are_taken_like_raw_contents(
     del typed.raw_input_contents[:]
     for tensor, values in zip(typed.inputs, obs.values(), strict=True):
         tensor.contents.fp32_contents.extend(values.ravel().tolist())
-    np.testing.assert_array_equal(actions_of(stub.ModelInfer(typed, metadata=AUTH)), raw)
+    # Not bit for bit: the two rows race for the model (one may run inline, the other in the
+    # worker's flight, or both in one), which moves actions by float32 rounding (7e-7 seen);
+    # a contents decoding error moves them by far more than the bound.
+    got = actions_of(stub.ModelInfer(typed, metadata=AUTH))
+    np.testing.assert_allclose(got, raw, rtol=0, atol=1e-5)
 
 
 def test_instruction_parameter_reaches_the_model(tmp_path: Path) -> None:

@@ -23,6 +23,7 @@ from xil.v1 import policy_pb2 as pb
 from xil_server.normalization import Affine
 from xil_server.runtime.engine import load_engine
 from xil_server.samplers import make_plan, run_plan
+from xil_server.serving.batcher import MODES
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.metrics import Metrics
 from xil_server.serving.service import PolicyServer
@@ -34,10 +35,12 @@ def inline_count(server: PolicyServer, model: str) -> float:
 
 
 class Recorder:
-    """Wraps engine.predict: the batch size of every call and the most calls at once."""
+    """Wraps engine.encode, what every model call of both batching modes starts with (inline
+    and request mode: inside predict; step mode: a boarding): the batch size of every call
+    and the most calls at once."""
 
     def __init__(self, engine: Any, hold_s: float = 0.0) -> None:
-        self.real = engine.predict
+        self.real = engine.encode
         self.hold_s = hold_s
         self.sizes: list[int] = []
         self.running = 0
@@ -76,13 +79,15 @@ def test_a_lone_request_runs_inline(tiny_model: Path) -> None:
         server.stop()
 
 
-def test_requests_behind_an_inline_call_form_one_batch(tiny_model: Path) -> None:
+@pytest.mark.parametrize("mode", MODES)
+def test_requests_behind_an_inline_call_form_one_batch(tiny_model: Path, mode: str) -> None:
     engine = load_engine(tiny_model)
-    server = PolicyServer({"tiny": engine}, ServerConfig(port=0)).start()
+    config = ServerConfig(port=0, batching={"mode": mode})
+    server = PolicyServer({"tiny": engine}, config).start()
     recorder = Recorder(engine, hold_s=0.5)
     batcher = server.models["tiny"].batcher
     try:
-        engine.predict = recorder  # type: ignore[method-assign]
+        engine.encode = recorder  # type: ignore[method-assign]
         before = inline_count(server, "tiny")
         with PolicyClient(server.target, timeout_s=30) as client:
             window = observation(SPEC, (2,))
@@ -104,16 +109,18 @@ def test_requests_behind_an_inline_call_form_one_batch(tiny_model: Path) -> None
         assert recorder.sizes == [1, 4]  # the four that arrived meanwhile: one batch
         assert recorder.most == 1  # never two model calls at once
     finally:
-        engine.predict = recorder.real  # type: ignore[method-assign]
+        engine.encode = recorder.real  # type: ignore[method-assign]
         server.stop()
 
 
-def test_concurrent_requests_never_overlap_model_calls(tiny_model: Path) -> None:
+@pytest.mark.parametrize("mode", MODES)
+def test_concurrent_requests_never_overlap_model_calls(tiny_model: Path, mode: str) -> None:
     engine = load_engine(tiny_model)
-    server = PolicyServer({"tiny": engine}, ServerConfig(port=0)).start()
+    config = ServerConfig(port=0, batching={"mode": mode})
+    server = PolicyServer({"tiny": engine}, config).start()
     recorder = Recorder(engine, hold_s=0.01)
     try:
-        engine.predict = recorder  # type: ignore[method-assign]
+        engine.encode = recorder  # type: ignore[method-assign]
         before = inline_count(server, "tiny")
         with PolicyClient(server.target, timeout_s=30) as client:
             window = observation(SPEC, (2,))
@@ -132,7 +139,7 @@ def test_concurrent_requests_never_overlap_model_calls(tiny_model: Path) -> None
         assert max(recorder.sizes) > 1  # under load, batches formed
         assert inline_count(server, "tiny") > before  # and idle moments ran inline
     finally:
-        engine.predict = recorder.real  # type: ignore[method-assign]
+        engine.encode = recorder.real  # type: ignore[method-assign]
         server.stop()
 
 

@@ -499,8 +499,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--batching",
         choices=("request", "step"),
-        help="request (default): a batch runs start to end; step: requests join a running "
-        "batch at its next denoising step",
+        help="step (default): requests join a running batch at its next denoising step; "
+        "request: a batch is requests of one step count, run start to end",
     )
     p.add_argument("--max-sessions", type=int, help="concurrent StreamActions sessions")
     p.add_argument("--idle-timeout-s", type=float, help="close sessions silent this long")

@@ -8,9 +8,20 @@ model call is running queue and form the next batch, up to ``max_batch_size``. O
 model (``_run_lock``), taken by the worker for each batch and by an inline request, keeps a
 model to one call at a time; the worker takes its batch from the queue only once it holds
 the lock, so the requests that queued behind an inline call still form one batch.
-A batch holds one step count; step counts take turns (round robin), so a request waits for
-at most the batch in progress plus one batch of each other step count, never for every
-queued request of a slower step count.
+Two modes (``mode``, ``batching.mode``):
+
+* ``step`` (the default), step-level batching: the worker keeps one flight of rows, each at
+  its own step of its own plan, and makes one denoiser call per step for all of them
+  (:mod:`xil_server.stepping`); queued requests of any step count board between two steps
+  while the flight has room (max_batch_size rows), and each row leaves when its plan is
+  done. A request waits for the next step, not for a whole batch, and a short request is
+  not held for a long one's steps. Requests with a real-time chunking prefix run their whole
+  plan, alone, between two steps.
+* ``request``: a batch holds one step count and runs start to end.
+
+In both, step counts take turns (round robin: whole batches in request mode, one boarding
+row at a time in step mode), so a request waits for at most one batch (row) of each other
+step count queued before it, never for every queued request of a slower step count.
 
 Guarantees (docs/operations.md):
 
@@ -91,7 +102,7 @@ class Batcher:
         max_wait_ms: float = 0.0,
         max_queue: int = 1024,
         on_health: Callable[[bool], None] = lambda serving: None,
-        mode: str = "request",
+        mode: str = "step",
     ) -> None:
         self.name = name
         self.engine = engine
@@ -265,6 +276,8 @@ class Batcher:
             room = self.max_batch_size - (len(flight) if flight is not None else 0)
             jobs = self._board_jobs(room, wait=first)
             first = False
+            # Out of the queue, so in hand: failed, not lost, if the worker dies before landing.
+            self._in_hand = self._flight_jobs(flight) + (jobs or [])
             if jobs is None:  # closed: what is in flight fails with the pending jobs
                 for job in self._flight_jobs(flight):
                     fail(job, unavailable(f"model {self.name!r} is shutting down: retry elsewhere"))  # fmt: skip
@@ -281,8 +294,10 @@ class Batcher:
             flight = self._land(self._step(self._expire(flight)))
 
     def _board_jobs(self, room: int, wait: bool) -> list[Job] | None:
-        """Up to ``room`` queued jobs, oldest first across step counts (None once closed);
-        with ``wait`` (an empty flight), first wait max_wait_ms for the batch to fill."""
+        """Up to ``room`` queued jobs (None once closed), one at a time from the step count
+        whose turn it is (as batches take turns in request mode: with a full flight a job
+        waits for at most one job of each other step count queued before it); with
+        ``wait`` (an empty flight), first wait max_wait_ms for the batch to fill."""
         with self._cond:
             if wait and self._queued:
                 oldest = min(q[0].enqueued for q in self._queues.values())
@@ -292,13 +307,14 @@ class Batcher:
                 return None
             jobs: list[Job] = []
             while len(jobs) < room and self._queued:
-                steps = min(self._queues, key=lambda s: self._queues[s][0].enqueued)
+                steps = self._turns.popleft()
                 queue = self._queues[steps]
                 jobs.append(queue.popleft())
                 self._queued -= 1
-                if not queue:
+                if queue:
+                    self._turns.append(steps)
+                else:
                     del self._queues[steps]
-                    self._turns.remove(steps)
             return jobs
 
     def _board(self, jobs: list[Job]) -> Flight | None:

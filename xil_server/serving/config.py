@@ -42,7 +42,7 @@ class BatchingConfig(Strict):
         1024, ge=1, description="queued requests per model; beyond: RESOURCE_EXHAUSTED"
     )
     mode: Literal["request", "step"] = Field(
-        "request",
+        "step",
         description="request: a batch is requests of one step count, run start to end; "
         "step: requests join and leave a running batch between denoising steps "
         "(step-level batching, docs/operations.md)",
