@@ -14,8 +14,10 @@ It reports good-client errors, p50 / p99 for both modes, `xil_active_sessions` b
 after, RSS after pass 1 and pass 2, RSS growth per near-limit round, and how long SIGTERM took
 to exit. All traffic is on loopback and the run stops by itself.
 
-    python -m benchmarks.load [--clients 32] [--seconds 60] [--processes 4]
+    python -m benchmarks.load [--clients 32] [--seconds 60] [--processes 4] [--batching step]
+        (results/benchmarks/load_quiet.json: errors, p99_over_p50_ratio)
     python -m benchmarks.load --hostile [--clients 8] [--seconds 10] [--processes 2]
+        (results/benchmarks/load.json)
 """
 
 from __future__ import annotations
@@ -254,7 +256,9 @@ def hostile_mode(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def quiet_mode(args: argparse.Namespace) -> dict[str, Any]:
-    proc, target = start_server(["--model", str(args.model), "--threads", str(args.threads)])
+    proc, target = start_server(
+        ["--model", str(args.model), "--threads", str(args.threads), "--batching", args.batching]
+    )
     try:
         time.sleep(1.0)
         rss_start = rss_mb(proc.pid)
@@ -267,6 +271,7 @@ def quiet_mode(args: argparse.Namespace) -> dict[str, Any]:
         "server_rss_start_mb": round(rss_start, 1),
         "server_rss_end_mb": round(rss_end, 1),
         "server_rss_growth_ratio": round((rss_end - rss_start) / rss_start, 4),
+        "p99_over_p50_ratio": round(summary["latency_p99_ms"] / summary["latency_p50_ms"], 3),
     }
 
 
@@ -280,6 +285,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="server runtime threads")
     parser.add_argument("--hostile", action="store_true", help="beside hostile clients")
     parser.add_argument("--rounds", type=int, default=12, help="near-limit rounds (hostile)")
+    parser.add_argument("--batching", choices=("step", "request"), default="step")
     args = parser.parse_args()
 
     run = hostile_mode if args.hostile else quiet_mode
@@ -288,6 +294,7 @@ def main() -> None:
         "model": args.model.name,
         "clients": args.clients,
         "seconds": args.seconds,
+        **({} if args.hostile else {"batching": args.batching}),
         **run(args),
     }
     for name in ("quiet", "hostile_pass1", "hostile_pass2"):
@@ -297,7 +304,8 @@ def main() -> None:
               f"p50 {part['latency_p50_ms']} ms, p99 {part['latency_p99_ms']} ms")  # fmt: skip
         if not args.hostile:
             break
-    write_result("load", result)
+    # Two files: the quiet soak (32 sessions: errors, p99 / p50) and the hostile one.
+    write_result("load" if args.hostile else "load_quiet", result)
 
 
 if __name__ == "__main__":
