@@ -7,10 +7,14 @@ step (least-squares slope), and divides it by the p50 of one denoiser forward. T
 counts and the forward are timed round by round (one call of each per round), so a slow spell
 of the machine hits all of them alike instead of bending the slope. A ratio near 1 means a
 step costs one network call and nothing else (goal: at most 1.1); the encoder runs once per
-request, so it only shifts the intercept. Prints a table and, last, one JSON line (also
+request, so it only shifts the intercept. Both loops are measured: the engine's
+(``predict``: an inline or request-mode call) and a flight of one row through step-level
+batching (``flight``: xil_server.stepping, what the worker runs in step mode), each against
+the same forward. The whole measurement runs ``--repeats`` times (the goal holds in each);
+the per-model figures are the last run's. Prints a table and, last, one JSON line (also
 written to results/benchmarks/steps.json).
 
-    python -m benchmarks.steps [--runs 30] [--threads 1]
+    python -m benchmarks.steps [--runs 30] [--threads 1] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -27,8 +31,10 @@ from xil_server.checkpoint import load_checkpoint
 from xil_server.config import PolicyConfig
 from xil_server.runtime.engine import PolicyEngine, example_observations, load_engine
 from xil_server.samplers import make_plan
+from xil_server.stepping import Flight
 
 STEPS = (1, 4, 8, 12, 16)
+LOOPS = ("predict", "flight")  # the engine's whole-plan loop; step-level batching's flight
 HEADS = {"ddpm": {"type": "ddpm"}, "beso": {"type": "beso"}, "rf": {"type": "rf"}}
 ARCHITECTURES = {
     "decoder_only": {"type": "decoder_only", "n_layers": 4},
@@ -48,60 +54,97 @@ def build(out: Path, head: Mapping[str, object], architecture: Mapping[str, obje
     return save_random_model(out, config, state_spec())
 
 
-def measure(engine: PolicyEngine, runs: int) -> tuple[list[float], float]:
-    """p50 ms of a whole prediction at each of STEPS, and of one denoiser forward."""
+def measure(engine: PolicyEngine, runs: int) -> dict[str, list[float] | float]:
+    """p50 ms at each of STEPS of a whole prediction (``predict``: the engine's loop, what an
+    inline or request-mode call runs) and of a flight of one row (``flight``: step-level
+    batching's loop, boarding to landing), and of one denoiser forward."""
     obs = example_observations(engine.meta, engine.normalizer, 1)
 
     def predict(steps: int) -> Callable[[], object]:
         return lambda: engine.predict(obs, steps, [np.random.default_rng(0)])
+
+    def flight(steps: int) -> Callable[[], object]:
+        def run() -> object:
+            rows: Flight | None = engine.board(obs, [steps], [np.random.default_rng(0)], [0])
+            landed: list[tuple[object, np.ndarray]] = []
+            while rows is not None:
+                out, rows = engine.advance(rows).landed()
+                landed += out
+            return engine.finish(np.stack([x for _, x in landed]))
+
+        return run
 
     # One denoiser forward, as the sampling loop calls it: context precomputed.
     context = engine.runtime.encode(engine.normalizer.normalize_observations(obs))
     plan = make_plan(engine.config.head, 4)
     x = np.random.default_rng(0).standard_normal((1, engine.config.chunk, 7)).astype(np.float32)
     level = np.full((1,), plan.noise_level[0], dtype=np.float32)
-    calls: dict[str, Callable[[], object]] = {str(n): predict(n) for n in STEPS}
+    calls: dict[str, Callable[[], object]] = {f"predict{n}": predict(n) for n in STEPS}
+    calls.update({f"flight{n}": flight(n) for n in STEPS})
     calls["forward"] = lambda: engine.runtime.denoise(context, x, level)
     times: dict[str, list[float]] = {}
     time_round(calls, {})  # warm-up
     for _ in range(runs):
         time_round(calls, times)
     p50 = {name: float(np.median(t)) for name, t in times.items()}
-    return [p50[str(n)] for n in STEPS], p50["forward"]
+    return {
+        "predict": [p50[f"predict{n}"] for n in STEPS],
+        "flight": [p50[f"flight{n}"] for n in STEPS],
+        "forward": p50["forward"],
+    }
+
+
+def one_run(runs: int, threads: int, tmp: Path, result: dict[str, object]) -> float:
+    """Every model once; its figures into ``result``; returns the worst ratio of the run."""
+    worst = 0.0
+    for arch_name, arch in ARCHITECTURES.items():
+        for head_name, head in HEADS.items():
+            label = f"{head_name}_{arch_name}"
+            path = tmp / label
+            if not path.exists():
+                build(path, head, arch)
+                load_checkpoint(path)  # strict: the benchmark models are valid checkpoints
+            engine = load_engine(path, threads=threads)
+            m = measure(engine, runs)
+            forward = float(m["forward"])  # type: ignore[arg-type]
+            result[f"{label}_forward_ms"] = round(forward, 3)
+            for loop in LOOPS:
+                latencies: list[float] = m[loop]  # type: ignore[assignment]
+                slope = float(np.polyfit(STEPS, latencies, 1)[0])
+                ratio = slope / forward
+                worst = max(worst, ratio)
+                key = label if loop == "predict" else f"{label}_{loop}"
+                result[f"{key}_p50_ms"] = [round(v, 3) for v in latencies]
+                result[f"{key}_ms_per_step"] = round(slope, 3)
+                result[f"{key}_step_over_forward_ratio"] = round(ratio, 3)
+                row = "".join(f"{v:8.2f}" for v in latencies)
+                print(f"{label:<22}{loop:<8}{row}  {slope:8.2f} {forward:8.2f} {ratio:7.3f}")
+    return worst
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--runs", type=int, default=30, help="timed predictions per point")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=3, help="independent runs (goal: each)")
     args = parser.parse_args()
 
     result: dict[str, object] = {
         "threads": args.threads,
         "steps": list(STEPS),
+        "repeats": args.repeats,
     }
     header = "".join(f"{n:>8}" for n in STEPS)
-    print(f"{'model':<22}{header}   ms/step  forward   ratio")
-    worst = 0.0
+    worst: list[float] = []
     with tempfile.TemporaryDirectory() as tmp:
-        for arch_name, arch in ARCHITECTURES.items():
-            for head_name, head in HEADS.items():
-                label = f"{head_name}_{arch_name}"
-                path = build(Path(tmp) / label, head, arch)
-                load_checkpoint(path)  # strict: the benchmark models are valid checkpoints
-                engine = load_engine(path, threads=args.threads)
-                latencies, forward = measure(engine, args.runs)
-                slope = float(np.polyfit(STEPS, latencies, 1)[0])
-                ratio = slope / forward
-                worst = max(worst, ratio)
-                result[f"{label}_p50_ms"] = [round(v, 3) for v in latencies]
-                result[f"{label}_ms_per_step"] = round(slope, 3)
-                result[f"{label}_forward_ms"] = round(forward, 3)
-                result[f"{label}_step_over_forward_ratio"] = round(ratio, 3)
-                row = "".join(f"{v:8.2f}" for v in latencies)
-                print(f"{label:<22}{row}  {slope:8.2f} {forward:8.2f} {ratio:7.3f}")
-    result["max_step_over_forward_ratio"] = round(worst, 3)
-    print(f"marginal step cost / one denoiser forward: at most {worst:.3f}")
+        for repeat in range(args.repeats):
+            print(f"run {repeat + 1} of {args.repeats}")
+            print(f"{'model':<22}{'loop':<8}{header}   ms/step  forward   ratio")
+            worst.append(one_run(args.runs, args.threads, Path(tmp), result))
+    # The figures above are the last run's; the goal holds in every run.
+    result["max_step_over_forward_ratio_by_run"] = [round(w, 3) for w in worst]
+    result["max_step_over_forward_ratio"] = round(max(worst), 3)
+    print(f"marginal step cost / one denoiser forward, worst per run: {worst}")
     write_result("steps", result)
 
 
