@@ -74,7 +74,15 @@ lint: install
 proto: install
 	$(PY) scripts/gen_proto.py
 
-bench: install
+# The benchmarks that alternate other projects' servers and clients with ours (benchmarks.doors,
+# benchmarks.peers) need them in this venv: the bench extra.
+BENCH_STAMP := $(VENV)/.bench-installed
+
+$(BENCH_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e '.[bench]'
+	touch $@
+
+bench: $(BENCH_STAMP)
 	$(PY) -m benchmarks.serve_overhead
 	$(PY) -m benchmarks.runtimes
 	$(PY) -m benchmarks.batching

@@ -38,7 +38,10 @@ from xil_server.serving.server import default_model_dir
 
 def serve_openpi(model_dir: Path, port: int) -> None:
     """openpi's server around the engine (run in a subprocess: ``--serve-openpi PORT``)."""
-    from openpi_server.websocket_policy_server import WebsocketPolicyServer
+    try:
+        from openpi_server.websocket_policy_server import WebsocketPolicyServer
+    except ImportError:
+        sys.exit("benchmarks.peers needs openpi-server (the bench extra: make bench installs it)")
 
     engine = load_engine(model_dir, threads=1)
     names = [o.name for o in engine.spec.observations]
@@ -90,7 +93,11 @@ def main() -> None:
     xil, target = start_server(
         ["--model", str(model_dir), "--threads", "1", "--openpi-port", str(door_port)]
     )
-    peer, peer_port = start_openpi(model_dir)
+    try:
+        peer, peer_port = start_openpi(model_dir)
+    except BaseException:
+        stop_server(xil)  # not left running when openpi's server cannot start
+        raise
     try:
         with PolicyClient(target) as client:
             client.wait_ready()

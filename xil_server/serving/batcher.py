@@ -338,7 +338,7 @@ class Batcher:
         return rows
 
     def _encode(self, jobs: list[Job]) -> Flight:
-        obs = {k: np.concatenate([j.window[k] for j in jobs]) for k in jobs[0].window}
+        obs = rows_of(jobs)
         now = time.perf_counter()
         for job in jobs:
             job.started = now
@@ -435,7 +435,7 @@ class Batcher:
         self._deliver(live, pred)
 
     def _predict(self, steps: int, jobs: list[Job]) -> tuple[np.ndarray, float]:
-        obs = {k: np.concatenate([j.window[k] for j in jobs]) for k in jobs[0].window}
+        obs = rows_of(jobs)
         instructions = [j.instruction for j in jobs]
         # Rows with and without a prefix share the batch: a row without one gets exactly its
         # plain sample (its guidance weights are 0).
@@ -474,6 +474,13 @@ class Batcher:
         return RequestError(
             grpc.StatusCode.INTERNAL, f"model {self.name!r} failed on this request: {err}"
         )
+
+
+def rows_of(jobs: list[Job]) -> dict[str, np.ndarray]:
+    """The jobs' windows as one batch (B, T, *frame) per key (one job: its own arrays)."""
+    if len(jobs) == 1:
+        return jobs[0].window
+    return {k: np.concatenate([j.window[k] for j in jobs]) for k in jobs[0].window}
 
 
 def _past(deadline: float | None, now: float) -> bool:
