@@ -2,7 +2,8 @@
 
 What runs on CUDA is the code the CPU tests cover (tests/test_device.py); these check what
 only a GPU shows: actions on cuda match cpu's for the same seed, compiled and CUDA-graph
-denoisers match eager, onnxruntime's CUDA provider matches, training runs on the device."""
+denoisers match eager, a step-level batching flight matches predict, onnxruntime's CUDA
+provider matches, training runs on the device."""
 
 from __future__ import annotations
 
@@ -43,6 +44,23 @@ def test_compiled_denoisers_match_eager(tiny_model: Path, mode: str) -> None:
     compiled = load_engine(tiny_model, device="cuda", compile=mode)
     for _ in range(3):  # CUDA graphs are recorded on a later call: check the replays too
         np.testing.assert_allclose(predict(compiled), eager, atol=ATOL)
+
+
+def test_step_batching_flight_on_cuda_matches_predict(tiny_model: Path) -> None:
+    """Step-level batching on CUDA: the context stays on the device (joined and sliced there),
+    x is stepped on the host; rows boarding at different steps match predict alone."""
+    engine = load_engine(tiny_model, device="cuda")
+    windows = [{k: v[None] for k, v in observation(SPEC, (2,), seed=s).items()} for s in (0, 1)]
+    flight = engine.advance(engine.board(windows[0], [5], [np.random.default_rng(0)], [0]))
+    flight = flight.join(engine.board(windows[1], [2], [np.random.default_rng(1)], [1]))
+    assert flight.context.is_cuda
+    landed: dict[int, np.ndarray] = {}
+    while flight is not None:
+        out, flight = engine.advance(flight).landed()
+        landed.update(out)
+    for k, steps in ((0, 5), (1, 2)):
+        alone = engine.predict(windows[k], steps, [np.random.default_rng(k)]).actions[0]
+        np.testing.assert_allclose(engine.finish(landed[k][None])[0], alone, atol=ATOL)
 
 
 def test_onnxruntime_cuda_provider_matches_torch(tiny_model: Path, tmp_path: Path) -> None:
