@@ -97,9 +97,10 @@ class DerivedWeights:
     identity, storage address and version counter, so all three are noticed. The modules'
     parameter dicts are collected once (walking ``module.parameters()`` on every call costs
     several microseconds, a noticeable share of a small mixer's call): a submodule added
-    after the first call is not seen. While tracing (ONNX export) or with gradients on,
-    ``build`` runs every call: the exporter records the ops on the parameters (and folds them
-    into constants), and autograd sees them.
+    after the first call is not seen. While tracing (ONNX export), compiling (torch.compile)
+    or with gradients on, ``build`` runs every call: the exporter records the ops on the
+    parameters (and folds them into constants, as inductor does in a frozen graph), dynamo
+    cannot trace the key's data pointers (a graph break), and autograd sees them.
     """
 
     def __init__(self, build: Callable[[], tuple[torch.Tensor, ...]], module: nn.Module) -> None:
@@ -110,7 +111,7 @@ class DerivedWeights:
         self.value: tuple[torch.Tensor, ...] = ()
 
     def get(self) -> tuple[torch.Tensor, ...]:
-        if torch.jit.is_tracing() or torch.is_grad_enabled():
+        if torch.jit.is_tracing() or torch.is_grad_enabled() or torch.compiler.is_compiling():
             return self.build()
         if self.dicts is None:
             self.dicts = [m._parameters for m in self.module.modules()]
@@ -128,7 +129,9 @@ class DerivedWeights:
 class TwoForms(nn.Module):
     """A mixer with a fast inference form and its reference (training) form; ``forward``
     takes the reference one when gradients are on or while :func:`reference_forms` is
-    active. The two agree within float32 rounding (tests/test_backbone_forms.py)."""
+    active. The two agree within float32 rounding (tests/test_backbone_forms.py). Under
+    torch.compile a mixer may trace a third form, fast there (docs/backbones.md; checked
+    against eager by tests/test_compile.py)."""
 
     reference: bool = False
 

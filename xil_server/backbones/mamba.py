@@ -217,7 +217,10 @@ class Mamba(TwoForms):
         e = self.d_skip.numel()
         x, z = self.in_proj(u).split([e, e], dim=-1)  # 2 x (B, N, E); split: no size maths in ONNX
         x = F.silu(self.conv(x))
-        if self.reference or torch.is_grad_enabled():  # the training form
+        # The training form; also compiled (torch.compile), where a matmul's arithmetic counts
+        # more than the number of ops: x_proj and dt_proj apart are fewer multiply-adds than
+        # the fused (E, E) step map (docs/backbones.md).
+        if self.reference or torch.is_grad_enabled() or torch.compiler.is_compiling():
             dt, b, c = self.x_proj(x).split([self.dt_rank, self.d_state, self.d_state], dim=-1)
             dt = F.softplus(self.dt_proj(dt))  # (B, N, E), positive
             y = selective_scan(x, dt, -torch.exp(self.a_log), b, c) + x * self.d_skip

@@ -51,9 +51,18 @@ def mlstm_parallel(
     overflows however large the input gate grows. ``scaled_q``: q comes already
     multiplied by 1 / sqrt(Dh) (the fused inference form folds it into q's weights).
     """
-    log_f = torch.cumsum(F.logsigmoid(f_pre), dim=-1)  # (B, H, N): log prod_{r<=t} f_r
+    # Compiled (torch.compile): the mask without its cache (dynamo would trace through the
+    # cache, with a warning), and the cumulative sum as a masked sum, which inductor fuses
+    # with the ops around it (a cumsum is a call of its own).
+    compiling = torch.compiler.is_compiling()
+    later = (_later.__wrapped__ if compiling else _later)(q.shape[2], q.device)
+    log_sig = F.logsigmoid(f_pre)
+    if compiling:
+        log_f = log_sig[..., None, :].masked_fill(later, 0.0).sum(-1)
+    else:
+        log_f = torch.cumsum(log_sig, dim=-1)  # (B, H, N): log prod_{r<=t} f_r
     log_d = log_f[..., :, None] - (log_f - i_pre)[..., None, :]  # (B, H, N, N)
-    log_d = log_d.masked_fill(_later(q.shape[2], q.device), float("-inf"))
+    log_d = log_d.masked_fill(later, float("-inf"))
     row_max = log_d.amax(dim=-1, keepdim=True)  # finite: the diagonal is never masked
     scores = q @ k.transpose(-2, -1)
     if not scaled_q:
@@ -95,7 +104,11 @@ class HeadwiseLinear(nn.Module):
         """x (B, N, E) -> (B, N, E)."""
         b, n, e = x.shape
         blocks = x.reshape(b, n, e // self.block, self.block)
-        return torch.einsum("bngi,gio->bngo", blocks, self.weight).reshape(b, n, e) + self.bias
+        if torch.compiler.is_compiling():  # a multiply and a sum that inductor fuses
+            out = (blocks[..., None] * self.weight).sum(-2)
+        else:
+            out = torch.einsum("bngi,gio->bngo", blocks, self.weight)
+        return out.reshape(b, n, e) + self.bias
 
 
 def inner_width(cfg: XLSTMConfig, dim: int) -> int:
@@ -167,6 +180,8 @@ class MLSTM(TwoForms):
         """u (B, N, D) -> (B, N, D); output t depends on inputs 0..t only."""
         if self.reference or torch.is_grad_enabled():
             return self._forward_reference(u)
+        if torch.compiler.is_compiling():
+            return self._forward_compiled(u)
         up_w, up_b, qk_w, qk_b = self._fused.get()
         e, h = self.skip.numel(), self.n_heads
         x, z, v, gv = F.linear(u, up_w, up_b).split([e, e, e, 2 * h], dim=-1)
@@ -177,6 +192,22 @@ class MLSTM(TwoForms):
             self._heads(q), self._heads(k), self._heads(v), i_pre, f_pre, scaled_q=True
         )
         return self._output(cell, xc, z)
+
+    def _forward_compiled(self, u: torch.Tensor) -> torch.Tensor:
+        """The form torch.compile traces (docs/backbones.md). Compiled, a matmul costs its
+        multiply-adds more than its dispatch: the fused form's dense (E, E) q, k and v maps are
+        about half the mixer's, where the block-diagonal maps and the (3E, 2H) gate map are a
+        few multiply-adds per value inside kernels inductor fuses with the ops around them."""
+        x, z = self.up(u).chunk(2, dim=-1)  # 2 x (B, N, E)
+        xc = F.silu(self.conv(x))
+        q, k, v = self.q(xc), self.k(xc), self.v(x)
+        # (2H, 3E) and (2H,); folded into constants where the graph is frozen (CPU).
+        gate_w = torch.cat([self.igate.weight, self.fgate.weight])
+        gate_b = torch.cat([self.igate.bias, self.fgate.bias])
+        gates = (torch.cat([q, k, v], dim=-1)[..., None] * gate_w.T).sum(-2) + gate_b
+        i_pre, f_pre = gates.transpose(1, 2).split([self.n_heads] * 2, dim=1)  # 2 x (B, H, N)
+        h = mlstm_parallel(self._heads(q), self._heads(k), self._heads(v), i_pre, f_pre)
+        return self._output(h, xc, z)
 
     def _forward_reference(self, u: torch.Tensor) -> torch.Tensor:
         """The training form (each projection on its own): what :meth:`forward` must equal."""

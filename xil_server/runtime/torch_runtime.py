@@ -65,6 +65,28 @@ def load_weights(policy: Policy, weights: Mapping[str, np.ndarray], source: str)
 COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune")
 
 
+def compile_for_inference(
+    fn: Callable[..., torch.Tensor], mode: str, device: torch.device
+) -> Callable[..., torch.Tensor]:
+    """``fn`` (the denoiser) through torch.compile (inductor) in ``mode``, with its own cache
+    entries (``isolate_recompiles``: several compiled models in one process do not share one
+    recompile limit, past which torch would run them eagerly, with only a warning).
+
+    On CPU with inductor's freezing (docs/backbones.md): parameters are constants of the
+    compiled graph, so the weights the mixers derive from them (``DerivedWeights``, which a
+    compiled graph rebuilds) are folded at compile time and the linear layers run on
+    prepacked weights. A frozen graph keeps the weights of its first call: a served policy's
+    never change. Torch reads the flag while it traces, so it is set process-wide (like its
+    thread count); it applies to graphs compiled with gradients off only.
+    """
+    if device.type == "cpu":
+        import torch._inductor.config
+
+        torch._inductor.config.freezing = True
+    # isolate_recompiles is in torch.compile but not in its typed overloads (torch 2.13).
+    return torch.compile(fn, mode=mode, isolate_recompiles=True)  # type: ignore[call-overload]
+
+
 def check_device(device: str | torch.device, source: str) -> torch.device:
     """The torch device to run on, or a CheckpointError saying why it cannot be used here
     (instead of torch's assertion deep inside the first ``.to``)."""
@@ -102,7 +124,9 @@ class TorchRuntime:
         self.compile = compile
         # The guided (vector-Jacobian) path stays eager: it needs the autograd graph.
         self._denoise = (
-            policy.denoise if compile == "off" else torch.compile(policy.denoise, mode=compile)
+            policy.denoise
+            if compile == "off"
+            else compile_for_inference(policy.denoise, compile, self.device)
         )
 
     @classmethod
