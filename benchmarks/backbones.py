@@ -5,8 +5,10 @@ decoder-only layers, BESO with its 4 default steps, chunk 10): Transformer, Mamb
 last two with their width knob (``expand``, ``proj_factor``) set by ``match_parameters`` to the
 Transformer's mixer size. Each is loaded in torch (1 thread) and exported to ONNX and loaded in
 onnxruntime (1 thread, no spinning; torch's OpenMP threads passive too, as in
-benchmarks.runtimes). Mamba and xLSTM also run in their reference (training) form, in torch
-and exported, for comparison with the inference form. Whole predictions at batch 1 are timed
+benchmarks.runtimes), and loaded in torch with the denoiser compiled as ``xil serve --compile
+default`` compiles it (``torch_compiled``: inductor, weights frozen; its actions checked equal
+to eager's within 1e-5 first). Mamba and xLSTM also run in their reference (training) form, in
+torch and exported, for comparison with the inference form. Whole predictions at batch 1 are timed
 round by round (one call of every candidate per round, the order reversed every other
 round), so a slow spell of the machine hits all of them alike.
 
@@ -23,7 +25,7 @@ the waits for a core, which on a machine shared with other jobs inflate the wall
 few-millisecond call by a factor that depends on how long it runs.
 
 Ratios: ``<backbone>_<runtime>_ratio`` is its p50 over the Transformer's p50 in the same
-runtime (goal: at most 1.2); ``..._reference_ratio`` the same for the reference form;
+runtime (``torch``, ``torch_compiled``, ``onnx``; goal: at most 1.2); ``..._reference_ratio`` the same for the reference form;
 ``..._cpu_ratio`` the same in CPU time; ``<backbone>_train[_cpu]_ratio`` for the training
 step. Prints a table and, last, one JSON line (also written to
 results/benchmarks/backbones.json).
@@ -49,6 +51,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch._dynamo
 
 from benchmarks.common import STATE, save_random_model, state_spec, time_round, write_result
 from training.trainer import keep_large_buffers
@@ -61,6 +64,7 @@ from xil_server.policy import Policy
 from xil_server.runtime.engine import PolicyEngine, example_observations, load_engine
 
 DIM = 128
+COMPILED = "default"  # the --compile mode of the torch_compiled candidates
 
 
 def backbones() -> dict[str, Any]:
@@ -104,9 +108,23 @@ def candidates(tmp: Path) -> dict[str, Callable[[], object]]:
                 "torch": load_engine(path, threads=1),
                 "onnx": load_engine(tmp / f"{name}{suffix}-onnx", threads=1),
             }
+            if not reference:
+                engines["torch_compiled"] = compiled_engine(path, engines["torch"])
             for runtime, engine in engines.items():
                 calls[f"{name}_{runtime}{suffix}"] = functools.partial(predict, engine, form)
     return calls
+
+
+def compiled_engine(path: Path, eager: PolicyEngine) -> PolicyEngine:
+    """The model in torch with its denoiser compiled as ``xil serve --compile default`` does
+    (inductor, weights frozen on CPU: torch_runtime.compile_denoiser), compiled by its first
+    call, whose actions must equal the eager engine's for the same seed within 1e-5."""
+    engine = load_engine(path, threads=1, compile=COMPILED)
+    obs = example_observations(eager.meta, eager.normalizer, 1)
+    want, got = (e.predict(obs, None, [np.random.default_rng(0)]).actions for e in (eager, engine))
+    error = float(np.abs(got - want).max())
+    assert error <= 1e-5, f"{path.name}: compiled actions differ from eager by {error:.2e}"
+    return engine
 
 
 def predict(
@@ -237,24 +255,28 @@ def predictions(rounds: int) -> dict[str, float]:
     """p50 (ms, wall and CPU) of every candidate's batch-1 prediction and its ratio to the
     Transformer in the same runtime: ``<backbone>_<runtime>[_reference][_cpu]_ratio``."""
     with tempfile.TemporaryDirectory() as tmp:
-        wall, cpu = interleaved(candidates(Path(tmp)), rounds)
+        calls = candidates(Path(tmp))
+        # Every compiled candidate was compiled by its check: a compile while timing (a
+        # guard that fails per call) would be an error here, not a slow sample.
+        with torch._dynamo.config.patch(error_on_recompile=True):
+            wall, cpu = interleaved(calls, rounds)
     result: dict[str, float] = {}
     print(
-        f"{'candidate':<28}{'p50 ms':>10}{'/ transformer':>15}{'cpu ms':>10}{'/ transformer':>15}"
+        f"{'candidate':<32}{'p50 ms':>10}{'/ transformer':>15}{'cpu ms':>10}{'/ transformer':>15}"
     )
     for name in wall:
-        runtime = "onnx" if "_onnx" in name else "torch"
+        backbone, _, rest = name.partition("_")
+        runtime = "torch_compiled" if rest.startswith("torch_compiled") else rest.split("_")[0]
         base = f"transformer_{runtime}"
         ratios = wall[name] / wall[base], cpu[name] / cpu[base]
         print(
-            f"{name:<28}{wall[name]:>10.3f}{ratios[0]:>15.3f}{cpu[name]:>10.3f}{ratios[1]:>15.3f}"
+            f"{name:<32}{wall[name]:>10.3f}{ratios[0]:>15.3f}{cpu[name]:>10.3f}{ratios[1]:>15.3f}"
         )
         result[f"{name}_p50_ms"] = round(wall[name], 3)
         result[f"{name}_cpu_p50_ms"] = round(cpu[name], 3)
-        if not name.startswith("transformer"):
-            backbone, _, form = name.partition(f"_{runtime}")
-            result[f"{backbone}_{runtime}{form}_ratio"] = round(ratios[0], 3)
-            result[f"{backbone}_{runtime}{form}_cpu_ratio"] = round(ratios[1], 3)
+        if backbone != "transformer":
+            result[f"{name}_ratio"] = round(ratios[0], 3)  # backbone_runtime[_reference]
+            result[f"{name}_cpu_ratio"] = round(ratios[1], 3)
     return result
 
 
