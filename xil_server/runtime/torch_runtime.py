@@ -73,11 +73,12 @@ def compile_for_inference(
     recompile limit, past which torch would run them eagerly, with only a warning).
 
     On CPU with inductor's freezing (docs/backbones.md): parameters are constants of the
-    compiled graph, so the weights the mixers derive from them (``DerivedWeights``, which a
-    compiled graph rebuilds) are folded at compile time and the linear layers run on
-    prepacked weights. A frozen graph keeps the weights of its first call: a served policy's
-    never change. Torch reads the flag while it traces, so it is set process-wide (like its
-    thread count); it applies to graphs compiled with gradients off only.
+    compiled graph, so ops on parameters alone (weights the mixers derive from them) are
+    folded at compile time and the linear layers run on prepacked weights: measured 9 %
+    faster denoiser calls for the Transformer and xLSTM, 1 % for Mamba. A frozen graph keeps
+    the weights of its first call: a served policy's never change. Torch reads the flag
+    while it traces, so it is set process-wide (like its thread count); it applies to graphs
+    compiled with gradients off only.
     """
     if device.type == "cpu":
         import torch._inductor.config
