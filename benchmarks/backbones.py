@@ -8,8 +8,8 @@ onnxruntime (1 thread, no spinning; torch's OpenMP threads passive too, as in
 benchmarks.runtimes), and loaded in torch with the denoiser compiled as ``xil serve --compile
 default`` compiles it (``torch_compiled``: inductor, weights frozen; its actions checked equal
 to eager's within 1e-5 first). Mamba and xLSTM also run in their reference (training) form, in
-torch and exported, for comparison with the inference form. Whole predictions at batch 1 are timed
-round by round (one call of every candidate per round, the order reversed every other
+torch and exported, for comparison with the inference form. Whole predictions at batch 1 are
+timed round by round (one call of every candidate per round, the order reversed every other
 round), so a slow spell of the machine hits all of them alike.
 
 The scan alone is also timed in three forms (torch, 1 thread, the matched Mamba's shapes, batch
@@ -25,10 +25,10 @@ the waits for a core, which on a machine shared with other jobs inflate the wall
 few-millisecond call by a factor that depends on how long it runs.
 
 Ratios: ``<backbone>_<runtime>_ratio`` is its p50 over the Transformer's p50 in the same
-runtime (``torch``, ``torch_compiled``, ``onnx``; goal: at most 1.2); ``..._reference_ratio`` the same for the reference form;
-``..._cpu_ratio`` the same in CPU time; ``<backbone>_train[_cpu]_ratio`` for the training
-step. Prints a table and, last, one JSON line (also written to
-results/benchmarks/backbones.json).
+runtime (``torch``, ``torch_compiled``, ``onnx``; goal: at most 1.2); ``..._reference_ratio``
+the same for the reference form; ``..._cpu_ratio`` the same in CPU time;
+``<backbone>_train[_cpu]_ratio`` for the training step. Prints a table and, last, one JSON
+line (also written to results/benchmarks/backbones.json).
 
     python -m benchmarks.backbones [--rounds 150] [--train-rounds 10] [--train-batch 128]
 """
@@ -117,7 +117,7 @@ def candidates(tmp: Path) -> dict[str, Callable[[], object]]:
 
 def compiled_engine(path: Path, eager: PolicyEngine) -> PolicyEngine:
     """The model in torch with its denoiser compiled as ``xil serve --compile default`` does
-    (inductor, weights frozen on CPU: torch_runtime.compile_denoiser), compiled by its first
+    (inductor, weights frozen on CPU: torch_runtime.compile_for_inference), compiled by its first
     call, whose actions must equal the eager engine's for the same seed within 1e-5."""
     engine = load_engine(path, threads=1, compile=COMPILED)
     obs = example_observations(eager.meta, eager.normalizer, 1)
