@@ -321,6 +321,16 @@ def main() -> None:
             result[f"{label}_echo_aio_p50_ms"] = round(ap, 3)
             for part, ms in splits[label].items():
                 result[f"{label}_{part}_mean_ms"] = round(ms, 3)
+            # What the round trip adds outside the server's model call (its mean minus the
+            # call's own timer and the queue), and how much slower the same model ran inside
+            # the server than in this process: both processes share the machine's caches, and
+            # this one's in-process calls (one before each Predict and each echo) evict the
+            # server's model between its calls; that part is not the service's code.
+            parts = splits[label]
+            service = float(np.mean(remote)) - parts["server_inference"] - parts["server_queue"]
+            result[f"{label}_outside_model_call_mean_ms"] = round(service, 3)
+            excess = parts["server_inference"] - float(np.mean(local))
+            result[f"{label}_model_call_excess_mean_ms"] = round(excess, 3)
             row = [f"{ms:.2f}ms" for ms in (lp, rp, rp - lp)] + [f"{rp / lp:.3f}"]
             row += [f"{ms:.2f}ms" for ms in (ep, ap)]
             print(f"{label:<12}" + "".join(f"{cell:>15}" for cell in row))
