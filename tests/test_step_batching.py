@@ -24,6 +24,7 @@ from clients.client import PolicyClient, PolicyError
 from tests.conftest import SPEC, observation, tiny_config, write_model
 from xil_server.config import BCConfig, BesoConfig, DDPMConfig, HeadConfig, RFConfig
 from xil_server.export.onnx import export_model
+from xil_server.rtc import Prefix
 from xil_server.runtime.engine import PolicyEngine, load_engine
 from xil_server.samplers import make_plan, request_noise, run_plan
 from xil_server.serving.batcher import BATCHED_ATOL, Batcher, Job
@@ -310,6 +311,41 @@ def test_batcher_drops_a_row_whose_deadline_passed(tiny_engine: PolicyEngine) ->
             assert jobs[1].result(timeout=30).actions.shape == (4, 7)
     finally:
         batcher.close()
+
+
+def test_prefixed_requests_that_board_together_run_as_one_batch(tiny_engine: PolicyEngine) -> None:
+    """Real-time chunking prefixes are not stepped: those boarding together run their whole
+    plan as one batch per step count (not one by one), beside the flight's plain rows."""
+    batcher = Batcher("tiny", tiny_engine, Metrics(), mode="step")
+    window = {k: v[None] for k, v in observation(SPEC, (2,)).items()}
+    previous = tiny_engine.predict(window, 4, [np.random.default_rng(0)]).actions[0]
+    prefix = Prefix(previous[1:], 1, 2, "hard")
+    real = tiny_engine.predict
+    sizes: list[int] = []
+
+    def predict(obs: Any, *args: Any, **kwargs: Any) -> Any:
+        sizes.append(len(obs["hinge"]))
+        return real(obs, *args, **kwargs)
+
+    seeds = (1, 2, 3)
+    try:
+        tiny_engine.predict = predict  # type: ignore[method-assign]
+        with batcher._run_lock:  # the model busy: all queue, then board together
+            prefixed = [
+                batcher.submit(Job(window, 4, np.random.default_rng(s), None, prefix=prefix))
+                for s in seeds
+            ]
+            plain = batcher.submit(Job(window, 4, np.random.default_rng(9), None))
+        results = [f.result(timeout=30).actions for f in prefixed]
+        plain.result(timeout=30)
+    finally:
+        tiny_engine.predict = real  # type: ignore[method-assign]
+        batcher.close()
+    assert sizes == [3]  # the three prefixed rows: one model call; the plain one flew
+    bound = BATCHED_ATOL * tiny_engine.normalizer.actions.scale
+    for seed, got in zip(seeds, results, strict=True):
+        alone = real(window, 4, [np.random.default_rng(seed)], None, [prefix]).actions[0]
+        assert (np.abs(got - alone) <= bound).all()
 
 
 def test_the_mode_is_a_setting_and_a_wrong_one_is_refused() -> None:

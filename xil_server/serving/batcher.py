@@ -16,7 +16,8 @@ Two modes (``mode``, ``batching.mode``):
   while the flight has room (max_batch_size rows), and each row leaves when its plan is
   done. A request waits for the next step, not for a whole batch, and a short request is
   not held for a long one's steps. Requests with a real-time chunking prefix run their whole
-  plan, alone, between two steps.
+  plan between two steps, batched with the other prefixed requests of their step count that
+  boarded with them.
 * ``request``: a batch holds one step count and runs start to end.
 
 In both, step counts take turns (round robin: whole batches in request mode, one boarding
@@ -283,8 +284,14 @@ class Batcher:
                     fail(job, unavailable(f"model {self.name!r} is shutting down: retry elsewhere"))  # fmt: skip
                 return
             live = self._live(jobs)
+            # Real-time chunking prefixes (inpainting; guided needs the denoiser's
+            # vector-Jacobian product) are not stepped: they run their whole plan, as one
+            # batch per step count, between two steps of the flight.
+            prefixed: dict[int, list[Job]] = {}
             for job in (j for j in live if j.prefix is not None):
-                self._run(job.steps, [job])  # a real-time chunking prefix: its whole plan, alone
+                prefixed.setdefault(job.steps, []).append(job)
+            for steps, group in prefixed.items():
+                self._run_live(steps, group)
             boarding = self._board([j for j in live if j.prefix is None])
             flight = boarding if flight is None else flight.join(boarding)
             if flight is None or not len(flight):
@@ -418,8 +425,11 @@ class Batcher:
 
     def _run(self, steps: int, jobs: list[Job]) -> None:
         live = self._live(jobs)
-        if not live:
-            return
+        if live:
+            self._run_live(steps, live)
+
+    def _run_live(self, steps: int, live: list[Job]) -> None:
+        """Run jobs already checked by :meth:`_live` (running, not expired) start to end."""
         try:
             pred = self._predict(steps, live)
         except Exception as err:  # a failed batch: each row again alone, so one bad row fails alone
