@@ -309,6 +309,13 @@ def test_batcher_drops_a_row_whose_deadline_passed(tiny_engine: PolicyEngine) ->
                 jobs[0].result(timeout=30)
             assert err.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
             assert jobs[1].result(timeout=30).actions.shape == (4, 7)
+            # A flight whose every row expires ends; the worker goes on serving.
+            with batcher._run_lock:
+                lone = batcher.submit(job(16, 0.2))
+            with pytest.raises(RequestError):
+                lone.result(timeout=30)
+            assert batcher.submit(job(2, None)).result(timeout=30).actions.shape == (4, 7)
+            assert batcher.restarts == 0
     finally:
         batcher.close()
 

@@ -268,9 +268,11 @@ class Batcher:
     def _fly(self) -> None:
         """Step-level batching (``mode="step"``): the worker keeps one flight of rows, each
         at its own step of its own plan, and makes one denoiser call per step for all of
-        them. Between two steps, queued requests board (oldest first, any step count, up to
-        max_batch_size rows in flight), rows whose plan is done are delivered, and rows
-        whose deadline passed are failed. Returns when nothing is in flight or queued."""
+        them. Between two steps, queued requests board (any step count, step counts taking
+        turns, up to max_batch_size rows in flight), rows whose deadline passed are failed,
+        and rows whose plan is done are delivered. A row whose client cancelled flies on to
+        its end (its RPC has ended; only its deadline is checked between steps). Returns
+        when nothing is in flight or queued."""
         flight: Flight | None = None
         first = True
         while True:
@@ -354,9 +356,11 @@ class Batcher:
             [j.instruction for j in jobs],
         )  # fmt: skip
 
-    def _step(self, flight: Flight) -> Flight | None:
+    def _step(self, flight: Flight | None) -> Flight | None:
         """One step of every row; if the call fails, each row again alone, so a row that
         fails alone fails (INTERNAL) and the others go on."""
+        if flight is None:
+            return None
         try:
             stepped = self.engine.advance(flight)
             self._batch_size.observe(len(flight))
@@ -377,18 +381,22 @@ class Batcher:
             out = one if out is None else out.join(one)
         return out
 
-    def _expire(self, flight: Flight) -> Flight:
-        """Fail and drop the rows whose deadline passed (their RPC has ended)."""
+    def _expire(self, flight: Flight) -> Flight | None:
+        """Fail and drop the rows whose deadline passed (their RPC has ended); None if no
+        row is left."""
         now = time.monotonic()
-        late = [i for i, r in enumerate(flight.rows) if _past(r.tag.deadline, now)]
-        for i in late:
-            fail(flight.rows[i].tag, RequestError(
+        keep = []
+        for i, row in enumerate(flight.rows):
+            if not _past(row.tag.deadline, now):
+                keep.append(i)
+                continue
+            fail(row.tag, RequestError(
                 grpc.StatusCode.DEADLINE_EXCEEDED,
                 f"deadline passed while model {self.name!r} ran the request",
             ))  # fmt: skip
-        if not late:
+        if len(keep) == len(flight):
             return flight
-        return flight.take([i for i in range(len(flight)) if i not in set(late)])
+        return flight.take(keep) if keep else None
 
     def _land(self, flight: Flight | None) -> Flight | None:
         """Deliver every row whose plan is done (actions checked finite); the rest fly on."""
