@@ -92,6 +92,7 @@ bench: $(BENCH_STAMP)
 	$(PY) -m benchmarks.doors
 	$(PY) -m benchmarks.rtc
 	$(PY) -m benchmarks.peers
+	$(PY) -m benchmarks.backbones
 
 clean:
 	rm -rf $(VENV) $(LIBERO_VENV) $(PEERS_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
