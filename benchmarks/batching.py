@@ -14,7 +14,8 @@ names, client i with denoising steps ``STEPS[i % len(STEPS)]`` (``--steps``, def
 in flight) before the next one starts, so every window starts clean and a slow spell of the
 machine hits every mode alike. Reports throughput, p50 and p99 per mode and per step count
 over its windows, and the ratios. Prints a table and, last, one JSON line (also written to
-results/benchmarks/batching.json).
+results/benchmarks/batching.json; with other ``--steps``, e.g. 4, to
+results/benchmarks/batching_steps_4.json).
 
     python -m benchmarks.batching [--model DIR] [--clients 16] [--windows 12] [--window-s 2]
         [--steps 2,4,8,16]
@@ -33,6 +34,7 @@ from xil_server.runtime.engine import example_observations, load_engine
 from xil_server.serving.server import default_model_dir
 
 MODES = ("off", "request", "step")
+DEFAULT_STEPS = "2,4,8,16"
 SERVE_ARGS = {
     "off": ["--max-batch-size", "1"],
     "request": ["--max-batch-size", "16", "--batching", "request"],
@@ -155,7 +157,7 @@ def main() -> None:
     parser.add_argument("--windows", type=int, default=12, help="windows, cycling the modes")
     parser.add_argument("--window-s", type=float, default=2.0, help="seconds per window")
     parser.add_argument("--threads", type=int, default=1, help="runtime threads per server")
-    parser.add_argument("--steps", default="2,4,8,16", help="step counts, client i the i-th")
+    parser.add_argument("--steps", default=DEFAULT_STEPS, help="step counts, client i the i-th")
     args = parser.parse_args()
     steps = [int(s) for s in args.steps.split(",")]
 
@@ -191,7 +193,11 @@ def main() -> None:
         **{f"{mode}_{k}": round(v, 3) for mode in MODES for k, v in r[mode].items()},
         **{k: round(v, 3) for k, v in ratios.items()},
     }
-    write_result("batching", result)
+    # Other step counts than the default mix are another question: their own file.
+    default = args.steps == DEFAULT_STEPS
+    write_result(
+        "batching" if default else f"batching_steps_{args.steps.replace(',', '_')}", result
+    )
 
 
 if __name__ == "__main__":
