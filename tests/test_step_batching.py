@@ -320,6 +320,31 @@ def test_batcher_drops_a_row_whose_deadline_passed(tiny_engine: PolicyEngine) ->
         batcher.close()
 
 
+def test_a_row_whose_caller_is_gone_leaves_the_flight(tiny_engine: PolicyEngine) -> None:
+    """A cancelled call's row is dropped at the next step (its remaining steps not run)."""
+    batcher = Batcher("tiny", tiny_engine, Metrics(), mode="step")
+    window = {k: v[None] for k, v in observation(SPEC, (2,)).items()}
+    there = threading.Event()
+    there.set()
+    try:
+        with SlowDenoise(tiny_engine, 0.02) as slow:
+            with batcher._run_lock:  # both queue, then board together
+                gone = batcher.submit(
+                    Job(window, 16, np.random.default_rng(0), None, alive=there.is_set)
+                )
+                stays = batcher.submit(Job(window, 12, np.random.default_rng(1), None))
+            time.sleep(0.1)  # a few steps in
+            there.clear()  # the client cancels
+            with pytest.raises(RequestError) as err:
+                gone.result(timeout=30)
+            assert err.value.code == grpc.StatusCode.CANCELLED
+            assert stays.result(timeout=30).actions.shape == (4, 7)
+        rows = [len(lv) for lv in slow.levels]
+        assert len(rows) == 12 and rows[-1] == 1  # the 16-step row left before its end
+    finally:
+        batcher.close()
+
+
 def test_prefixed_requests_that_board_together_run_as_one_batch(tiny_engine: PolicyEngine) -> None:
     """Real-time chunking prefixes are not stepped: those boarding together run their whole
     plan as one batch per step count (not one by one), beside the flight's plain rows."""

@@ -84,6 +84,7 @@ class Job:
     deadline: float | None  # time.monotonic() after which the result is useless
     instruction: str = ""  # ignored by models without a language encoder
     prefix: Prefix | None = None  # real-time chunking: the previous chunk to continue
+    alive: Callable[[], bool] = lambda: True  # whether its caller still waits (step mode)
     enqueued: float = field(default_factory=time.monotonic)
     started: float = 0.0  # time.perf_counter() when its model work began (step batching)
     future: Future[Result] = field(default_factory=Future)
@@ -269,10 +270,9 @@ class Batcher:
         """Step-level batching (``mode="step"``): the worker keeps one flight of rows, each
         at its own step of its own plan, and makes one denoiser call per step for all of
         them. Between two steps, queued requests board (any step count, step counts taking
-        turns, up to max_batch_size rows in flight), rows whose deadline passed are failed,
-        and rows whose plan is done are delivered. A row whose client cancelled flies on to
-        its end (its RPC has ended; only its deadline is checked between steps). Returns
-        when nothing is in flight or queued."""
+        turns, up to max_batch_size rows in flight), rows whose deadline passed or whose
+        caller is gone are failed and dropped, and rows whose plan is done are delivered.
+        Returns when nothing is in flight or queued."""
         flight: Flight | None = None
         first = True
         while True:
@@ -382,18 +382,22 @@ class Batcher:
         return out
 
     def _expire(self, flight: Flight) -> Flight | None:
-        """Fail and drop the rows whose deadline passed (their RPC has ended); None if no
-        row is left."""
+        """Fail and drop the rows nobody waits for any more: deadline passed, or the caller
+        gone (a cancelled call, a closed connection); None if no row is left. Their steps
+        are not run: a client that cancels costs the model one step at most."""
         now = time.monotonic()
         keep = []
         for i, row in enumerate(flight.rows):
-            if not _past(row.tag.deadline, now):
+            job: Job = row.tag
+            if _past(job.deadline, now):
+                fail(job, RequestError(
+                    grpc.StatusCode.DEADLINE_EXCEEDED,
+                    f"deadline passed while model {self.name!r} ran the request",
+                ))  # fmt: skip
+            elif not job.alive():
+                fail(job, RequestError(grpc.StatusCode.CANCELLED, "the client cancelled the request"))  # fmt: skip
+            else:
                 keep.append(i)
-                continue
-            fail(row.tag, RequestError(
-                grpc.StatusCode.DEADLINE_EXCEEDED,
-                f"deadline passed while model {self.name!r} ran the request",
-            ))  # fmt: skip
         if len(keep) == len(flight):
             return flight
         return flight.take(keep) if keep else None

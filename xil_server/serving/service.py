@@ -199,7 +199,9 @@ class ModelHandle:
         there (a cancel or a passed deadline also cancels the queued job)."""
         steps = self.check_steps(steps)
         instruction = self.check_instruction(instruction)
-        job = Job(window, steps, rng, caller.deadline, instruction, prefix=prefix)
+        job = Job(
+            window, steps, rng, caller.deadline, instruction, prefix=prefix, alive=caller.alive
+        )
         result = wait_result(self.batcher.submit(job), caller.deadline, caller.alive, self.name)
         return Answer(result.actions, job.steps, result.inference_ms)
 
