@@ -257,7 +257,8 @@ class PolicyEngine:
         instructions: Sequence[str] | None = None,
     ) -> Flight:
         """Encode new rows (obs (B, T, ...), one step count, generator and tag per row) and
-        start their plans: a :class:`Flight` at step 0, to :meth:`join` one in progress."""
+        start their plans: a :class:`Flight` at step 0, to join one in progress
+        (:meth:`Flight.join`)."""
         plans = [make_plan(self.config.head, self.steps.check(s)) for s in steps]
         context = self.encode(obs, instructions)
         shape = (self.config.chunk, self.spec.action_dim)
