@@ -139,7 +139,7 @@ class Batcher:
         now in the calling thread. The future is done when an inline run returns."""
         with self._cond:
             if self._closed:
-                raise unavailable(f"model {self.name!r} is shutting down: retry elsewhere")
+                raise self._shutting_down()
             if self._queued >= self.max_queue:
                 raise RequestError(
                     grpc.StatusCode.RESOURCE_EXHAUSTED,
@@ -192,7 +192,7 @@ class Batcher:
             self._queued = 0
             self._cond.notify_all()
         for job in pending:
-            fail(job, unavailable(f"model {self.name!r} is shutting down: retry elsewhere"))
+            fail(job, self._shutting_down())
         self.thread.join(timeout=1.0)  # a batch in progress finishes on its own (daemon)
 
     # ------------------------------------------------------------------ the worker
@@ -283,7 +283,7 @@ class Batcher:
             self._in_hand = self._flight_jobs(flight) + (jobs or [])
             if jobs is None:  # closed: what is in flight fails with the pending jobs
                 for job in self._flight_jobs(flight):
-                    fail(job, unavailable(f"model {self.name!r} is shutting down: retry elsewhere"))  # fmt: skip
+                    fail(job, self._shutting_down())
                 return
             live = self._live(jobs)
             # Real-time chunking prefixes (inpainting; guided needs the denoiser's
@@ -395,7 +395,7 @@ class Batcher:
                     f"deadline passed while model {self.name!r} ran the request",
                 ))  # fmt: skip
             elif not job.alive():
-                fail(job, RequestError(grpc.StatusCode.CANCELLED, "the client cancelled the request"))  # fmt: skip
+                fail(job, RequestError(grpc.StatusCode.CANCELLED, "the client cancelled"))
             else:
                 keep.append(i)
         if len(keep) == len(flight):
@@ -488,6 +488,9 @@ class Batcher:
                 f"model {self.name!r} produced {bad} non-finite action values for this request; "
                 "refused (the server never returns a non-finite action)",
             ))  # fmt: skip
+
+    def _shutting_down(self) -> RequestError:
+        return unavailable(f"model {self.name!r} is shutting down: retry elsewhere")
 
     def _internal(self, err: Exception) -> RequestError:
         if isinstance(err, RequestError):
