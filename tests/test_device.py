@@ -62,6 +62,25 @@ def test_the_torch_runtime_runs_a_whole_plan_on_the_model_device(tiny_model: Pat
     assert tuple(x.shape) == (2, ckpt.config.chunk, ckpt.spec.action_dim)
 
 
+def test_a_step_batching_flight_kept_on_the_device_copies_nothing_out_per_step(
+    tiny_model: Path,
+) -> None:
+    """A flight kept on the model's device (meta here: a meta tensor cannot be copied out)
+    boards, joins, steps, drops and lands rows there; x leaves only when rows land."""
+    ckpt = load_checkpoint(tiny_model)
+    runtime = TorchRuntime.from_checkpoint(ckpt, device="meta")
+    runtime.to_host = lambda x: x  # type: ignore[method-assign,assignment]  # keep it on meta
+    engine = PolicyEngine(runtime, ckpt.meta, ckpt.normalizer)
+    obs = example_observations(ckpt.meta, ckpt.normalizer, 1)
+    flight = engine.board(obs, [3], [np.random.default_rng(0)], ["a"])  # automatic: off cpu
+    assert flight.x.device.type == "meta"
+    flight = engine.advance(flight).join(engine.board(obs, [1], [np.random.default_rng(1)], ["b"]))
+    flight = engine.advance(flight)
+    landed, flight = flight.landed()
+    assert [tag for tag, _ in landed] == ["b"] and landed[0][1].device.type == "meta"
+    assert flight is not None and flight.x.device.type == "meta" and len(flight) == 1
+
+
 @pytest.mark.parametrize("head", ["beso", "ddpm"])
 def test_the_device_loop_gives_the_host_loop_actions(tmp_path: Path, head: str) -> None:
     """On cpu the device loop is the path taken, and its samples equal (bit for bit) the

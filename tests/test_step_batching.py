@@ -137,19 +137,24 @@ def engines(tmp_path_factory: pytest.TempPathFactory) -> dict[str, PolicyEngine]
     return {"torch": load_engine(model), "onnx": load_engine(root / "ddpm_onnx")}
 
 
-@pytest.mark.parametrize("runtime", ["torch", "onnx"])
+# (runtime, where the flight keeps x): torch tensors through the torch runtime's device loop
+# (its default, on any device), numpy on the host (onnxruntime's, and torch's if asked)
+FLIGHTS = [("torch", False), ("torch", True), ("onnx", False)]
+
+
+@pytest.mark.parametrize(("runtime", "on_device"), FLIGHTS, ids=["torch", "torch-device", "onnx"])
 def test_engine_flight_matches_each_request_alone(
-    engines: dict[str, PolicyEngine], runtime: str
+    engines: dict[str, PolicyEngine], runtime: str, on_device: bool
 ) -> None:
     engine = engines[runtime]
     windows = [{k: v[None] for k, v in observation(SPEC, (2,), seed=s).items()} for s in range(3)]
     steps = [6, 2, 4]
-    flight = engine.board(windows[0], steps[:1], [np.random.default_rng(10)], [0])
+    flight = engine.board(windows[0], steps[:1], [np.random.default_rng(10)], [0], None, on_device)
+    assert isinstance(flight.x, np.ndarray) != on_device  # the storage asked for
     flight = engine.advance(flight)  # request 1 and 2 board after one step of request 0
     later = {k: np.concatenate([w[k] for w in windows[1:]]) for k in windows[0]}
-    flight = flight.join(
-        engine.board(later, steps[1:], [np.random.default_rng(s) for s in (11, 12)], [1, 2])
-    )
+    rngs = [np.random.default_rng(s) for s in (11, 12)]
+    flight = flight.join(engine.board(later, steps[1:], rngs, [1, 2], None, on_device))
     landed: dict[int, np.ndarray] = {}
     while flight is not None:
         out, flight = engine.advance(flight).landed()

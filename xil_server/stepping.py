@@ -14,10 +14,12 @@ joins, then one draw after each step whose noise coefficient is nonzero; a row a
 without noise draws nothing), so a seeded request gets the same actions alone, batched with
 whole requests or stepped beside rows at other steps, to float32 rounding.
 
-x lives on the host (numpy); the context stays whatever the runtime's ``encode`` returns
-(a torch tensor on the model's device, or a numpy array) and is joined and sliced by the
-runtime. Imports no torch. Real-time chunking prefixes are not stepped here: a request with a
-prefix runs its whole plan (:func:`run_plan`).
+The context stays whatever the runtime's ``encode`` returns (a torch tensor on the model's
+device, or a numpy array) and is joined by the runtime. x lives where :class:`Arrays` says:
+on the host (numpy, :data:`HOST`), or on the runtime's device (torch tensors on a GPU: only
+the step's coefficients and noise go in, a few hundred bytes a row, and x comes out once, when
+a row lands). Imports no torch. Real-time chunking prefixes are not stepped here: a request
+with a prefix runs its whole plan (:func:`run_plan`).
 """
 
 from __future__ import annotations
@@ -37,9 +39,28 @@ from xil_server.samplers import (
     x0_box,
 )
 
-# context (B, ...), x_in (B, Ta, Da) float32, level (B,) float32 -> prediction (B, Ta, Da)
-ContextDenoise = Callable[[Any, np.ndarray, np.ndarray], np.ndarray]
-Join = Callable[[Sequence[Any]], Any]  # contexts -> one context, rows in order
+# context (B, ...), x_in (B, Ta, Da) float32, level (B,) float32 -> prediction (B, Ta, Da),
+# all but the context of the flight's array kind (Arrays)
+ContextDenoise = Callable[[Any, Any, Any], Any]
+Join = Callable[[Sequence[Any]], Any]  # arrays -> one array of all their rows, in order
+
+
+@dataclass(frozen=True)
+class Arrays:
+    """Where a flight keeps x: ``to_device`` (numpy -> there), ``to_host`` (there -> numpy)
+    and ``join`` (concatenate rows there). Arrays of either kind take ``+``, ``*``, numpy
+    integer indexing and the samplers' clip."""
+
+    to_device: Callable[[np.ndarray], Any]
+    to_host: Callable[[Any], np.ndarray]
+    join: Join
+
+
+def _concatenate(arrays: Sequence[np.ndarray]) -> np.ndarray:
+    return np.concatenate(list(arrays))
+
+
+HOST = Arrays(lambda a: a, np.asarray, _concatenate)
 
 
 @dataclass
@@ -55,17 +76,21 @@ class Row:
 
 
 class Flight:
-    """Rows in flight: ``x`` (B, Ta, Da) float32, ``context`` (B, ...), one :class:`Row` each.
-    Immutable in use: every method returns a new Flight, so a step that fails leaves the
-    flight as it was (and its rows can be retried one by one)."""
+    """Rows in flight: ``x`` (B, Ta, Da) float32 (kept as ``arrays`` says), ``context``
+    (B, ...), one :class:`Row` each. Immutable in use: every method returns a new Flight,
+    so a step that fails leaves the flight as it was (and its rows can be retried one by
+    one)."""
 
-    def __init__(self, rows: list[Row], x: np.ndarray, context: Any, join: Join) -> None:
+    def __init__(
+        self, rows: list[Row], x: Any, context: Any, join: Join, arrays: Arrays = HOST
+    ) -> None:
         if len(rows) != len(x):
             raise ValueError(f"{len(rows)} rows for x of batch {len(x)}")
         self.rows = rows
         self.x = x
         self.context = context
-        self._join = join
+        self._join = join  # the runtime's, for contexts
+        self.arrays = arrays
 
     @classmethod
     def board(
@@ -76,46 +101,62 @@ class Flight:
         context: Any,
         shape: tuple[int, int],
         join: Join,
+        arrays: Arrays = HOST,
     ) -> Flight:
         """New rows at step 0: x = init_scale * z_0, z_0 from each row's generator."""
         z0 = np.stack([rng.standard_normal(shape, dtype=np.float32) for rng in rngs])
         init = np.array([p.init_scale for p in plans], np.float32)[:, None, None]
         rows = [Row(p, g, t) for p, g, t in zip(plans, rngs, tags, strict=True)]
-        return cls(rows, init * z0, context, join)
+        return cls(rows, arrays.to_device(init * z0), context, join, arrays)
 
     def __len__(self) -> int:
         return len(self.rows)
+
+    def _with(self, rows: list[Row], x: Any, context: Any) -> Flight:
+        return Flight(rows, x, context, self._join, self.arrays)
 
     def join(self, other: Flight | None) -> Flight:
         if other is None or not other.rows:
             return self
         if not self.rows:
             return other
-        x = np.concatenate([self.x, other.x])
-        context = self._join([self.context, other.context])
-        return Flight(self.rows + other.rows, x, context, self._join)
+        x = self.arrays.join([self.x, other.x])
+        return self._with(self.rows + other.rows, x, self._join([self.context, other.context]))
 
     def take(self, indices: Sequence[int]) -> Flight:
         """The rows at ``indices``, in that order (their x and context rows with them)."""
         idx = np.asarray(indices, dtype=np.int64)
-        rows = [self.rows[i] for i in idx]
-        return Flight(rows, self.x[idx], self.context[idx], self._join)
+        return self._with([self.rows[i] for i in idx], self.x[idx], self.context[idx])
 
     def step(self, denoise: ContextDenoise, bounds: Bounds | None) -> Flight:
         """One denoiser call for every row, each at its own step; returns the flight after it
         (rows advanced by one step, their noise drawn)."""
         rows = [Row(r.plan, r.rng, r.tag, r.step) for r in self.rows]
-        c = {name: _per_row(rows, name) for name in COEFFICIENTS}
-        level = np.array([r.plan.noise_level[r.step] for r in rows], np.float32)
+        put = self.arrays.to_device
+        c = {name: put(_per_row(rows, name)) for name in COEFFICIENTS}
+        level = put(np.array([r.plan.noise_level[r.step] for r in rows], np.float32))
         pred = denoise(self.context, c["input_scale"] * self.x, level)
-        x0 = estimate_x0(c, self.x, pred, self._box(bounds))
+        box = self._box(bounds)
+        x0 = estimate_x0(c, self.x, pred, None if box is None else (put(box[0]), put(box[1])))
         x = next_x(c, self.x, x0)
-        for b, row in enumerate(rows):
-            if row.plan.noise_coef[row.step] > 0:  # the draw run_plan makes after this step
-                z = row.rng.standard_normal(x.shape[1:], dtype=np.float32)
-                x[b] += c["noise_coef"][b, 0, 0] * z
+        z = self._noise(rows, tuple(self.x.shape[1:]))
+        if z is not None:  # the draws run_plan makes after this step, rows without: 0
+            x = x + c["noise_coef"] * put(z)
+        for row in rows:
             row.step += 1
-        return Flight(rows, x, self.context, self._join)
+        return self._with(rows, x, self.context)
+
+    @staticmethod
+    def _noise(rows: Sequence[Row], shape: tuple[int, ...]) -> np.ndarray | None:
+        """Each row's fresh noise for its step (from its own generator, only where its step
+        has a nonzero noise coefficient; zeros elsewhere), None if no row draws."""
+        drawing = [b for b, r in enumerate(rows) if r.plan.noise_coef[r.step] > 0]
+        if not drawing:
+            return None
+        z = np.zeros((len(rows), *shape), np.float32)
+        for b in drawing:
+            z[b] = rows[b].rng.standard_normal(shape, dtype=np.float32)
+        return z
 
     def _box(self, bounds: Bounds | None) -> tuple[np.ndarray, np.ndarray] | None:
         """Every row's x0 box: the rows are one model's, so one head and one clip."""
@@ -126,12 +167,13 @@ class Flight:
         return None if box is None else (box[0], box[1])
 
     def landed(self) -> tuple[list[tuple[Any, np.ndarray]], Flight | None]:
-        """(tag, final x (Ta, Da)) of every row whose plan is done, and the rows still in
-        flight (None if none is left)."""
+        """(tag, final x (Ta, Da), on the host) of every row whose plan is done, and the rows
+        still in flight (None if none is left)."""
         done = [i for i, r in enumerate(self.rows) if r.done]
         if not done:
             return [], self
-        out = [(self.rows[i].tag, self.x[i]) for i in done]
+        xs = self.arrays.to_host(self.x[np.asarray(done, dtype=np.int64)])  # one copy out
+        out = [(self.rows[i].tag, xs[k]) for k, i in enumerate(done)]
         left = [i for i, r in enumerate(self.rows) if not r.done]
         return out, self.take(left) if left else None
 

@@ -34,7 +34,7 @@ from xil_server.samplers import (
     run_plan,
     step_range,
 )
-from xil_server.stepping import Flight
+from xil_server.stepping import HOST, Arrays, Flight
 
 
 class Runtime(Protocol):
@@ -255,18 +255,40 @@ class PolicyEngine:
         rngs: Sequence[np.random.Generator],
         tags: Sequence[Any],
         instructions: Sequence[str] | None = None,
+        on_device: bool | None = None,
     ) -> Flight:
         """Encode new rows (obs (B, T, ...), one step count, generator and tag per row) and
         start their plans: a :class:`Flight` at step 0, to join one in progress
-        (:meth:`Flight.join`)."""
+        (:meth:`Flight.join`). ``on_device``: keep x on the runtime's device (None: wherever
+        the runtime has a device loop, i.e. torch on any device: one path on the CPU and on
+        a GPU; numpy on the host otherwise)."""
         plans = [make_plan(self.config.head, self.steps.check(s)) for s in steps]
         context = self.encode(obs, instructions)
         shape = (self.config.chunk, self.spec.action_dim)
-        return Flight.board(plans, rngs, tags, context, shape, self.runtime.join)
+        arrays = self._flight_arrays(on_device)
+        return Flight.board(plans, rngs, tags, context, shape, self.runtime.join, arrays)
+
+    def _flight_arrays(self, on_device: bool | None) -> Arrays:
+        """Where a new flight keeps x: the runtime's device (a runtime with a device loop),
+        or the host."""
+        runtime = self.runtime
+        has_loop = hasattr(runtime, "denoise_on_device")
+        if on_device is None:
+            on_device = has_loop
+        if not on_device:
+            return HOST
+        if not has_loop:
+            raise ValueError(f"the {runtime.name} runtime has no device loop to keep x on")
+        r: DeviceRuntime = runtime  # type: ignore[assignment]
+        return Arrays(r.to_device, r.to_host, r.join)
 
     def advance(self, flight: Flight) -> Flight:
-        """One denoiser call for every row of ``flight``, each at its own step."""
-        return flight.step(self.runtime.denoise, self.action_bounds())
+        """One denoiser call for every row of ``flight``, each at its own step (on the
+        device, for a flight kept there)."""
+        if flight.arrays is HOST:
+            return flight.step(self.runtime.denoise, self.action_bounds())
+        runtime: DeviceRuntime = self.runtime  # type: ignore[assignment]
+        return flight.step(runtime.denoise_on_device, self.action_bounds())
 
 
 def example_observations(
