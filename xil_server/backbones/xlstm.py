@@ -181,7 +181,7 @@ class MLSTM(TwoForms):
         if self.reference or torch.is_grad_enabled():
             return self._forward_reference(u)
         if torch.compiler.is_compiling():
-            return self._forward_compiled(u)
+            return self._forward_reference(u, fused_gates=True)
         up_w, up_b, qk_w, qk_b = self._fused.get()
         e, h = self.skip.numel(), self.n_heads
         x, z, v, gv = F.linear(u, up_w, up_b).split([e, e, e, 2 * h], dim=-1)
@@ -193,30 +193,28 @@ class MLSTM(TwoForms):
         )
         return self._output(cell, xc, z)
 
-    def _forward_compiled(self, u: torch.Tensor) -> torch.Tensor:
-        """The form torch.compile traces (docs/backbones.md). Compiled, a matmul costs its
-        multiply-adds more than its dispatch: the fused form's dense (E, E) q, k and v maps are
-        about half the mixer's, where the block-diagonal maps and the (3E, 2H) gate map are a
-        few multiply-adds per value inside kernels inductor fuses with the ops around them."""
-        x, z = self.up(u).chunk(2, dim=-1)  # 2 x (B, N, E)
-        xc = F.silu(self.conv(x))
-        q, k, v = self.q(xc), self.k(xc), self.v(x)
-        # (2H, 3E) and (2H,); folded into constants where the graph is frozen (CPU).
-        gate_w = torch.cat([self.igate.weight, self.fgate.weight])
-        gate_b = torch.cat([self.igate.bias, self.fgate.bias])
-        gates = (torch.cat([q, k, v], dim=-1)[..., None] * gate_w.T).sum(-2) + gate_b
-        i_pre, f_pre = gates.transpose(1, 2).split([self.n_heads] * 2, dim=1)  # 2 x (B, H, N)
-        h = mlstm_parallel(self._heads(q), self._heads(k), self._heads(v), i_pre, f_pre)
-        return self._output(h, xc, z)
+    def _forward_reference(self, u: torch.Tensor, fused_gates: bool = False) -> torch.Tensor:
+        """The training form (each projection on its own): what :meth:`forward` must equal.
 
-    def _forward_reference(self, u: torch.Tensor) -> torch.Tensor:
-        """The training form (each projection on its own): what :meth:`forward` must equal."""
+        With ``fused_gates``, the form torch.compile traces (docs/backbones.md): the gate
+        pre-activations as one (3E, 2H) map written as a multiply and a sum, which inductor
+        fuses with the ops around it. Compiled, a matmul costs its multiply-adds more than its
+        dispatch: the eager inference form's dense (E, E) q, k and v maps are about half the
+        mixer's, where the block-diagonal maps and the gate map are a few multiply-adds per
+        value."""
         x, z = self.up(u).chunk(2, dim=-1)  # 2 x (B, N, E)
         xc = F.silu(self.conv(x))
         q, k, v = self.q(xc), self.k(xc), self.v(x)
         qkv = torch.cat([q, k, v], dim=-1)
-        i_pre = self.igate(qkv).transpose(1, 2)  # (B, H, N)
-        f_pre = self.fgate(qkv).transpose(1, 2)
+        if fused_gates:
+            # (2H, 3E) and (2H,); folded into constants where the graph is frozen (CPU).
+            gate_w = torch.cat([self.igate.weight, self.fgate.weight])
+            gate_b = torch.cat([self.igate.bias, self.fgate.bias])
+            gates = (qkv[..., None] * gate_w.T).sum(-2) + gate_b
+            i_pre, f_pre = gates.transpose(1, 2).split([self.n_heads] * 2, dim=1)  # (B, H, N)
+        else:
+            i_pre = self.igate(qkv).transpose(1, 2)  # (B, H, N)
+            f_pre = self.fgate(qkv).transpose(1, 2)
         h = mlstm_parallel(self._heads(q), self._heads(k), self._heads(v), i_pre, f_pre)
         return self._output(h, xc, z)
 
