@@ -47,6 +47,7 @@ from collections import deque
 from collections.abc import Callable
 from concurrent.futures import CancelledError, Future, InvalidStateError
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import grpc
 import numpy as np
@@ -67,6 +68,7 @@ BATCHED_ATOL = 1e-4
 # request: a batch is requests of one step count, run start to end; step: requests join and
 # leave a running batch between denoising steps (step-level batching).
 MODES = ("request", "step")
+T = TypeVar("T")
 
 
 @dataclass
@@ -330,21 +332,7 @@ class Batcher:
         """Encode ``jobs`` into new rows (one encode call; alone, row by row, if it fails)."""
         if not jobs:
             return None
-        try:
-            return self._encode(jobs)
-        except Exception as err:
-            if len(jobs) == 1:
-                fail(jobs[0], self._internal(err))
-                return None
-        rows: Flight | None = None
-        for job in jobs:
-            try:
-                one = self._encode([job])
-            except Exception as row_err:
-                fail(job, self._internal(row_err))
-                continue
-            rows = one if rows is None else rows.join(one)
-        return rows
+        return self._row_by_row(self._encode, jobs, lambda: [(j, [j]) for j in jobs])
 
     def _encode(self, jobs: list[Job]) -> Flight:
         obs = rows_of(jobs)
@@ -357,27 +345,36 @@ class Batcher:
         )  # fmt: skip
 
     def _step(self, flight: Flight | None) -> Flight | None:
-        """One step of every row; if the call fails, each row again alone, so a row that
-        fails alone fails (INTERNAL) and the others go on."""
+        """One step of every row; if the call fails, each row again alone."""
         if flight is None:
             return None
+        rows = lambda: [(r.tag, flight.take([i])) for i, r in enumerate(flight.rows)]  # noqa: E731
+        return self._row_by_row(self._advance, flight, rows)
+
+    def _advance(self, flight: Flight) -> Flight:
+        stepped = self.engine.advance(flight)
+        self._batch_size.observe(len(flight))
+        return stepped
+
+    def _row_by_row(
+        self, run: Callable[[T], Flight], whole: T, parts: Callable[[], list[tuple[Job, T]]]
+    ) -> Flight | None:
+        """``run(whole)``; if that fails, ``run`` on each job's part alone, so a job that fails
+        alone fails (INTERNAL) and the others go on, joined (None if none is left)."""
         try:
-            stepped = self.engine.advance(flight)
-            self._batch_size.observe(len(flight))
-            return stepped
+            return run(whole)
         except Exception as err:
-            if len(flight) == 1:
-                fail(flight.rows[0].tag, self._internal(err))
+            alone = parts()
+            if len(alone) == 1:
+                fail(alone[0][0], self._internal(err))
                 return None
         out: Flight | None = None
-        for i in range(len(flight)):
-            row = flight.take([i])
+        for job, part in alone:
             try:
-                one = self.engine.advance(row)
+                one = run(part)
             except Exception as row_err:
-                fail(row.rows[0].tag, self._internal(row_err))
+                fail(job, self._internal(row_err))
                 continue
-            self._batch_size.observe(1)
             out = one if out is None else out.join(one)
         return out
 
