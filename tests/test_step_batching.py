@@ -67,12 +67,12 @@ def test_a_flight_row_equals_its_plan_run_alone(name: str) -> None:
         if k < len(counts):
             plan = make_plan(head, counts[k])
             new = Flight.board(
-                [plan], [np.random.default_rng(k)], [k], contexts[k : k + 1], SHAPE, cat
+                [plan], [np.random.default_rng(k)], [k], contexts[k : k + 1], SHAPE, cat, BOUNDS
             )
             flight = new if flight is None else flight.join(new)
         if flight is None:
             break
-        flight = flight.step(rowwise, BOUNDS)
+        flight = flight.step(rowwise)
         out, flight = flight.landed()
         landed.update(out)
     assert sorted(landed) == list(range(len(counts)))
@@ -95,11 +95,11 @@ def test_a_flight_mixes_steps_in_one_call() -> None:
     first = Flight.board(
         plans[:1], [np.random.default_rng(0)], ["a"], np.ones(1, np.float32), SHAPE, cat
     )
-    flight = first.step(recording, None).step(recording, None)
+    flight = first.step(recording).step(recording)
     second = Flight.board(
         plans[1:], [np.random.default_rng(1)], ["b"], np.ones(1, np.float32), SHAPE, cat
     )
-    flight = flight.join(second).step(recording, None)
+    flight = flight.join(second).step(recording)
     np.testing.assert_allclose(calls[-1], [0.5, 1.0])  # "a" at step 2 (t = 0.5), "b" at step 0
 
 
@@ -119,7 +119,7 @@ def test_a_failed_step_leaves_the_flight_as_it_was() -> None:
         raise RuntimeError("boom")
 
     with pytest.raises(RuntimeError):
-        flight.step(broken, None)
+        flight.step(broken)
     np.testing.assert_array_equal(flight.x, before)
     assert [r.step for r in flight.rows] == [0, 0]
 

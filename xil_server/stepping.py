@@ -82,7 +82,13 @@ class Flight:
     one)."""
 
     def __init__(
-        self, rows: list[Row], x: Any, context: Any, join: Join, arrays: Arrays = HOST
+        self,
+        rows: list[Row],
+        x: Any,
+        context: Any,
+        join: Join,
+        arrays: Arrays = HOST,
+        box: tuple[Any, Any] | None = None,
     ) -> None:
         if len(rows) != len(x):
             raise ValueError(f"{len(rows)} rows for x of batch {len(x)}")
@@ -91,6 +97,7 @@ class Flight:
         self.context = context
         self._join = join  # the runtime's, for contexts
         self.arrays = arrays
+        self.box = box  # every row's x0 box (the rows are one model's), kept as arrays says
 
     @classmethod
     def board(
@@ -101,19 +108,26 @@ class Flight:
         context: Any,
         shape: tuple[int, int],
         join: Join,
+        bounds: Bounds | None = None,
         arrays: Arrays = HOST,
     ) -> Flight:
-        """New rows at step 0: x = init_scale * z_0, z_0 from each row's generator."""
+        """New rows at step 0: x = init_scale * z_0, z_0 from each row's generator.
+        ``bounds``: the normalized action range, for plans that clip x0 (samplers.x0_box)."""
+        clips = {p.clip for p in plans}
+        if len(clips) != 1:
+            raise ValueError(f"rows of different x0 clips {sorted(map(str, clips))} in one flight")
         z0 = np.stack([rng.standard_normal(shape, dtype=np.float32) for rng in rngs])
         init = np.array([p.init_scale for p in plans], np.float32)[:, None, None]
         rows = [Row(p, g, t) for p, g, t in zip(plans, rngs, tags, strict=True)]
-        return cls(rows, arrays.to_device(init * z0), context, join, arrays)
+        box = x0_box(plans[0], bounds)
+        kept = None if box is None else (arrays.to_device(box[0]), arrays.to_device(box[1]))
+        return cls(rows, arrays.to_device(init * z0), context, join, arrays, kept)
 
     def __len__(self) -> int:
         return len(self.rows)
 
     def _with(self, rows: list[Row], x: Any, context: Any) -> Flight:
-        return Flight(rows, x, context, self._join, self.arrays)
+        return Flight(rows, x, context, self._join, self.arrays, self.box)
 
     def join(self, other: Flight | None) -> Flight:
         if other is None or not other.rows:
@@ -128,7 +142,7 @@ class Flight:
         idx = np.asarray(indices, dtype=np.int64)
         return self._with([self.rows[i] for i in idx], self.x[idx], self.context[idx])
 
-    def step(self, denoise: ContextDenoise, bounds: Bounds | None) -> Flight:
+    def step(self, denoise: ContextDenoise) -> Flight:
         """One denoiser call for every row, each at its own step; returns the flight after it
         (rows advanced by one step, their noise drawn)."""
         rows = [Row(r.plan, r.rng, r.tag, r.step) for r in self.rows]
@@ -136,8 +150,7 @@ class Flight:
         c = {name: put(_per_row(rows, name)) for name in COEFFICIENTS}
         level = put(np.array([r.plan.noise_level[r.step] for r in rows], np.float32))
         pred = denoise(self.context, c["input_scale"] * self.x, level)
-        box = self._box(bounds)
-        x0 = estimate_x0(c, self.x, pred, None if box is None else (put(box[0]), put(box[1])))
+        x0 = estimate_x0(c, self.x, pred, self.box)
         x = next_x(c, self.x, x0)
         z = self._noise(rows, tuple(self.x.shape[1:]))
         if z is not None:  # the draws run_plan makes after this step, rows without: 0
@@ -157,14 +170,6 @@ class Flight:
         for b in drawing:
             z[b] = rows[b].rng.standard_normal(shape, dtype=np.float32)
         return z
-
-    def _box(self, bounds: Bounds | None) -> tuple[np.ndarray, np.ndarray] | None:
-        """Every row's x0 box: the rows are one model's, so one head and one clip."""
-        boxes = {r.plan.clip for r in self.rows}
-        if len(boxes) != 1:
-            raise ValueError(f"rows of different x0 clips {sorted(map(str, boxes))} in one flight")
-        box = x0_box(self.rows[0].plan, bounds)
-        return None if box is None else (box[0], box[1])
 
     def landed(self) -> tuple[list[tuple[Any, np.ndarray]], Flight | None]:
         """(tag, final x (Ta, Da), on the host) of every row whose plan is done, and the rows

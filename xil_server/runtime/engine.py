@@ -266,7 +266,8 @@ class PolicyEngine:
         context = self.encode(obs, instructions)
         shape = (self.config.chunk, self.spec.action_dim)
         arrays = self._flight_arrays(on_device)
-        return Flight.board(plans, rngs, tags, context, shape, self.runtime.join, arrays)
+        join = self.runtime.join
+        return Flight.board(plans, rngs, tags, context, shape, join, self.action_bounds(), arrays)
 
     def _flight_arrays(self, on_device: bool | None) -> Arrays:
         """Where a new flight keeps x: the runtime's device (a runtime with a device loop),
@@ -286,9 +287,9 @@ class PolicyEngine:
         """One denoiser call for every row of ``flight``, each at its own step (on the
         device, for a flight kept there)."""
         if flight.arrays is HOST:
-            return flight.step(self.runtime.denoise, self.action_bounds())
+            return flight.step(self.runtime.denoise)
         runtime: DeviceRuntime = self.runtime  # type: ignore[assignment]
-        return flight.step(runtime.denoise_on_device, self.action_bounds())
+        return flight.step(runtime.denoise_on_device)
 
 
 def example_observations(
