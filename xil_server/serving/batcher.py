@@ -408,9 +408,10 @@ class Batcher:
             jobs = [job for job, _ in landed]
             actions = self.engine.finish(np.stack([x for _, x in landed]))
             now = time.perf_counter()
-            for job in jobs:
-                self._inference_time.observe(now - job.started)
-            self._deliver_rows(jobs, actions, [(now - j.started) * 1e3 for j in jobs], len(flight))
+            seconds = [now - job.started for job in jobs]
+            for s in seconds:
+                self._inference_time.observe(s)
+            self._deliver_rows(jobs, actions, [s * 1e3 for s in seconds], len(flight))
         return rest
 
     @staticmethod
