@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import onnx
 import onnxruntime as ort
 import pytest
 import torch
@@ -14,7 +15,13 @@ from torch import nn
 
 from benchmarks.backbones import closed_form_scan
 from xil_server.backbones import BACKBONES
-from xil_server.backbones.mamba import Mamba, _ScanFunction, inference_scan, selective_scan
+from xil_server.backbones.mamba import (
+    Mamba,
+    _ScanFunction,
+    inference_scan,
+    selective_scan,
+)
+from xil_server.backbones.mamba import softplus as mamba_softplus
 from xil_server.backbones.xlstm import MLSTM
 from xil_server.config import MambaConfig, XLSTMConfig
 from xil_server.layers import CausalDepthwiseConv1d, reference_forms
@@ -119,23 +126,47 @@ class _Wrapped(nn.Module):
         return self.inner(u)
 
 
-@pytest.mark.parametrize("name", list(CONFIGS))
-def test_exported_inference_form_matches_torch_at_another_batch(name: str, tmp_path: Path) -> None:
-    """Exported as xil_server/export/onnx.py does (TorchScript exporter, example batch 2,
-    dynamic batch axis), then run at batch 3 against the in-memory module's reference form."""
-    module = mixer(name, 0)
-    path = tmp_path / f"{name}.onnx"
+def exported(module: nn.Module, example: torch.Tensor, path: Path) -> ort.InferenceSession:
+    """``module`` (one input, one output) exported as xil_server/export/onnx.py does
+    (TorchScript exporter, gradients off, a dynamic batch axis) and loaded in onnxruntime."""
     with torch.no_grad():
         torch.onnx.export(
-            _Wrapped(module), (torch.randn(2, 12, DIM),), str(path),
+            _Wrapped(module), (example,), str(path),
             input_names=["u"], output_names=["y"], opset_version=17, dynamo=False,
             dynamic_axes={"u": {0: "batch"}, "y": {0: "batch"}},
         )  # fmt: skip
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_exported_inference_form_matches_torch_at_another_batch(name: str, tmp_path: Path) -> None:
+    """Exported at example batch 2, then run at batch 3 against the in-memory module's
+    reference form."""
+    module = mixer(name, 0)
+    session = exported(module, torch.randn(2, 12, DIM), tmp_path / f"{name}.onnx")
     u = torch.randn(3, 12, DIM, generator=torch.Generator().manual_seed(3))
     (got,) = session.run(None, {"u": u.numpy()})
     _, reference = both_forms(module, u)
     assert_agree(torch.from_numpy(got), reference)
+
+
+def test_exported_softplus_is_softplus_without_its_node(tmp_path: Path) -> None:
+    """Mamba's step sizes exported (mamba.softplus while tracing: relu(x) + log(1 + exp(-|x|)),
+    no Softplus node, which onnxruntime runs one element at a time) against F.softplus, from
+    where softplus is exp(x) to where it is x: within two float32 ulps of max(1, softplus)."""
+
+    class Softplus(nn.Module):
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return mamba_softplus(x)
+
+    session = exported(Softplus(), torch.randn(2, 1), tmp_path / "softplus.onnx")
+    graph = onnx.load(str(tmp_path / "softplus.onnx")).graph
+    assert "Softplus" not in {node.op_type for node in graph.node}
+    x = torch.linspace(-40.0, 40.0, 400_001)[:, None]  # the batch axis is dynamic
+    (got,) = session.run(None, {"u": x.numpy()})
+    want = F.softplus(x.double())
+    error = (torch.from_numpy(got).double() - want).abs() / want.clamp(min=1.0)
+    assert error.max().item() <= 2 * 2.0**-23
 
 
 @pytest.mark.parametrize("dt_scale", [1e-6, 0.1, 100.0])
@@ -204,18 +235,34 @@ def test_training_scan_keeps_no_state_sized_tensor_for_backward() -> None:
     assert saved and max(t.numel() for t in saved) < x.numel() * a.shape[1]
 
 
-@pytest.mark.parametrize("batch", [1, 2, 3, 5])
-@pytest.mark.parametrize("grad", [False, True])
-def test_causal_conv_forms_equal_the_convolution(batch: int, grad: bool) -> None:
-    """Both forms of the depthwise causal conv (windows for an inference call of a row or
-    two, taps otherwise) against F.conv1d on the left-padded input."""
-    assert batch * 12 > CausalDepthwiseConv1d.WINDOWS_MAX_TOKENS or batch <= 2
+def causal_conv_case(batch: int) -> tuple[CausalDepthwiseConv1d, torch.Tensor, torch.Tensor]:
+    """A conv, an input (batch, 12, 6) and F.conv1d's answer on the left-padded input."""
     conv = CausalDepthwiseConv1d(6, 4)
     x = torch.randn(batch, 12, 6, generator=torch.Generator().manual_seed(batch))
     want = F.conv1d(F.pad(x.transpose(1, 2), (3, 0)), conv.weight, conv.bias, groups=6)
+    return conv, x, want.transpose(1, 2).detach()
+
+
+@pytest.mark.parametrize("batch", [1, 2, 3, 5])
+@pytest.mark.parametrize("grad", [False, True])
+def test_causal_conv_forms_equal_the_convolution(batch: int, grad: bool) -> None:
+    """Both eager forms of the depthwise causal conv (windows for an inference call of a row
+    or two, taps otherwise) against F.conv1d on the left-padded input."""
+    assert batch * 12 > CausalDepthwiseConv1d.WINDOWS_MAX_TOKENS or batch <= 2
+    conv, x, want = causal_conv_case(batch)
     with torch.set_grad_enabled(grad):
         got = conv(x)
-    torch.testing.assert_close(got, want.transpose(1, 2).detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("batch", [1, 3, 5])
+def test_exported_causal_conv_equals_the_convolution(batch: int, tmp_path: Path) -> None:
+    """The traced form (windows by one Gather with a constant index), exported at batch 2
+    and run at other batch sizes in onnxruntime, against F.conv1d."""
+    conv, x, want = causal_conv_case(batch)
+    session = exported(conv, torch.randn(2, 12, 6), tmp_path / "conv.onnx")
+    (got,) = session.run(None, {"u": x.numpy()})
+    torch.testing.assert_close(torch.from_numpy(got), want, rtol=1e-5, atol=1e-6)
 
 
 def test_mlstm_output_norm_is_the_groupnorm_per_head() -> None:

@@ -6,6 +6,7 @@ import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -52,11 +53,14 @@ class CausalDepthwiseConv1d(nn.Conv1d):
     12 tokens, 144 channels, kernel 4):
 
     - taps: ``kernel_size`` shifted multiply-adds, one ``addcmul`` each (the first adds the
-      bias). Used with gradients on, while tracing (it exports to plain ONNX
-      Pad/Slice/Mul/Add) and from ``WINDOWS_MAX_TOKENS`` tokens on (batch 4: 27 us against
-      30 us for windows; batch 32: 190 against 316);
-    - windows: every token's ``kernel_size`` inputs as one strided view, one multiply and a
-      sum: fewer ops, for inference calls of a row or two (batch 1: 16 us against 29 us).
+      bias). Used eagerly with gradients on and from ``WINDOWS_MAX_TOKENS`` tokens on
+      (batch 4: 27 us against 30 us for windows; batch 32: 190 against 316);
+    - windows: every token's ``kernel_size`` inputs, one multiply and a sum: fewer ops, for
+      eager inference calls of a row or two (batch 1: 16 us against 29 us), as one strided
+      view (``unfold``). While tracing (ONNX export) always the windows, as one Gather of the
+      padded tokens with a constant (N, K) index: five graph nodes (Pad, Gather, Mul,
+      ReduceSum, Add) where the taps export to thirteen, about 3 us less per conv in
+      onnxruntime at batch 1 (docs/backbones.md).
     """
 
     WINDOWS_MAX_TOKENS = 32  # batch x tokens up to which the windows form is faster
@@ -72,20 +76,31 @@ class CausalDepthwiseConv1d(nn.Conv1d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         k, n = self.kernel_size[0], x.shape[1]
         padded = nn.functional.pad(x, (0, 0, k - 1, 0))  # zeros before the first token
-        windowed = x.shape[0] * n <= self.WINDOWS_MAX_TOKENS
-        if windowed and not (torch.jit.is_tracing() or torch.is_grad_enabled()):
-            windows = padded.unfold(1, k, 1)  # (B, N, C, K): inputs t-K+1 .. t of token t
-            out = (windows * self.weight[:, 0, :]).sum(-1)
+        tracing = torch.jit.is_tracing()
+        if tracing or (x.shape[0] * n <= self.WINDOWS_MAX_TOKENS and not torch.is_grad_enabled()):
+            # Token t's window: inputs t-K+1 .. t, i.e. padded positions t .. t+K-1.
+            if tracing:  # (B, N, K, C), one Gather
+                windows, weight, axis = padded[:, _window_index(n, k)], self.weight[:, 0, :].T, 2
+            else:  # (B, N, C, K), one strided view
+                windows, weight, axis = padded.unfold(1, k, 1), self.weight[:, 0, :], -1
+            out = (windows * weight).sum(axis)
             return out if self.bias is None else out + self.bias
         taps = self._taps.get()
         # Shift j is padded[:, j : j + n], written with constant bounds (the end counted from
-        # the back) so that the exported graph computes no slice bounds from the length.
+        # the back): no slice bounds worked out from the length in a compiled graph.
         shifted = [padded[:, j : j - k + 1] for j in range(k - 1)] + [padded[:, k - 1 :]]
         first = shifted[0]
         out = first * taps[0] if self.bias is None else torch.addcmul(self.bias, first, taps[0])
         for j in range(1, k):
             out = torch.addcmul(out, shifted[j], taps[j])
         return out
+
+
+def _window_index(n: int, k: int) -> torch.Tensor:
+    """(N, K) int64: row t holds the padded positions t .. t+K-1, token t's window (inputs
+    t-K+1 .. t before the padding). Built from numpy, which the tracer does not record, so
+    the exported graph holds it as a constant (the sequence length is fixed per model)."""
+    return torch.from_numpy(np.arange(n)[:, None] + np.arange(k)[None, :])
 
 
 class DerivedWeights:

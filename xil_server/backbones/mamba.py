@@ -13,7 +13,9 @@ a model's sequence length is fixed by its config, so only the batch axis must st
 Two forms of the mixer (docs/backbones.md): the reference (training) form, with gradients on
 or inside ``layers.reference_forms``, and the inference form, with gradients off (serving,
 ONNX export). The inference form keeps derived weights between calls (``DerivedWeights``:
-A = -exp(a_log), and x_proj with dt_proj as one matmul) and runs :func:`inference_scan`:
+A = -exp(a_log), and x_proj with dt_proj as one matmul; an exported graph keeps the two
+apart and writes the softplus out, faster in onnxruntime: docs/backbones.md, "Exported")
+and runs :func:`inference_scan`:
 still a loop over the tokens, with the states written in place, because at X-IL's lengths
 the masked closed form (every pair s <= t at once, an (N, N) exponential per channel and
 state) measured several times slower on CPU than the loop (benchmarks/backbones.py,
@@ -73,7 +75,8 @@ def inference_scan(
     product per element): onnxruntime's Mul broadcasting both inputs took 55 us for both at
     the matched Mamba's shapes, its MatMul 23 us, where torch's broadcasting Mul is the
     faster (25 against 34 us). The sum over the state is a matmul ``(E, S) @ (S, 1)`` per
-    token in both.
+    token in both, its unit axis squeezed (an index exports to a Gather over the last axis,
+    which cost about 10 us more per layer in onnxruntime at batch 1).
     """
     if torch.jit.is_tracing():
         ones = torch.ones(1, a.shape[1], dtype=a.dtype, device=a.device)
@@ -88,7 +91,21 @@ def inference_scan(
         hs = torch.cat(states, dim=1)
     else:
         _, hs = _decays_and_states(x, dt, a, b)
-    return (hs @ c[..., None])[..., 0]
+    return (hs @ c[..., None]).squeeze(-1)  # Squeeze in the graph (an index is a Gather)
+
+
+def softplus(x: torch.Tensor) -> torch.Tensor:
+    """F.softplus, written out while tracing as ``relu(x) + log(1 + exp(-|x|))``.
+
+    onnxruntime's Softplus kernel computes one element at a time, where its Exp and Log are
+    vectorised: for the matched Mamba's (1, 12, 144) step sizes the one node cost about 15 us
+    more than the six (one thread; docs/backbones.md). The two differ by float32 rounding
+    (``1 + exp(-|x|)`` is rounded before the log): at most 1.2e-7 times max(1, softplus(x))
+    from x = -40 to 40 (tests/test_backbone_forms.py); exp(-|x|) never overflows.
+    """
+    if torch.jit.is_tracing():
+        return F.relu(x) + torch.log(1 + torch.exp(-x.abs()))
+    return F.softplus(x)
 
 
 def _scan_in_place(decay: torch.Tensor, hs: torch.Tensor) -> torch.Tensor:
@@ -212,20 +229,29 @@ class Mamba(TwoForms):
         bias = torch.cat([self.dt_proj.bias, self.dt_proj.bias.new_zeros(2 * self.d_state)])
         return -torch.exp(self.a_log), weight, bias
 
+    def _project_apart(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """x (B, N, E) -> A (E, S), dt before the softplus (B, N, E), B and C (B, N, S):
+        through x_proj's rank-r bottleneck and dt_proj."""
+        dt, b, c = self.x_proj(x).split([self.dt_rank, self.d_state, self.d_state], dim=-1)
+        return -torch.exp(self.a_log), self.dt_proj(dt), b, c
+
     def forward(self, u: torch.Tensor) -> torch.Tensor:
         """u (B, N, D) -> (B, N, D); output t depends on inputs 0..t only."""
         e = self.d_skip.numel()
         x, z = self.in_proj(u).split([e, e], dim=-1)  # 2 x (B, N, E); split: no size maths in ONNX
         x = F.silu(self.conv(x))
-        # The training form; also compiled (torch.compile), where a matmul's arithmetic counts
-        # more than the number of ops: x_proj and dt_proj apart are fewer multiply-adds than
-        # the fused (E, E) step map (docs/backbones.md).
+        # x_proj and dt_proj apart: the training form, and where a matmul's arithmetic counts
+        # more than the number of ops: compiled (torch.compile) and exported (onnxruntime: the
+        # fused (E, E) step map's extra multiply-adds cost about 5 us a layer more than the
+        # extra MatMul node saves at batch 1; docs/backbones.md). Eager inference fuses them.
         if self.reference or torch.is_grad_enabled() or torch.compiler.is_compiling():
-            dt, b, c = self.x_proj(x).split([self.dt_rank, self.d_state, self.d_state], dim=-1)
-            dt = F.softplus(self.dt_proj(dt))  # (B, N, E), positive
-            y = selective_scan(x, dt, -torch.exp(self.a_log), b, c) + x * self.d_skip
+            a, dt, b, c = self._project_apart(x)
+            y = selective_scan(x, F.softplus(dt), a, b, c) + x * self.d_skip
+            return self.out_proj(y * F.silu(z))
+        if torch.jit.is_tracing():
+            a, dt, b, c = self._project_apart(x)
         else:
             a, weight, bias = self._fused.get()
             dt, b, c = F.linear(x, weight, bias).split([e, self.d_state, self.d_state], dim=-1)
-            y = torch.addcmul(inference_scan(x, F.softplus(dt), a, b, c), x, self.d_skip)
+        y = torch.addcmul(inference_scan(x, softplus(dt), a, b, c), x, self.d_skip)
         return self.out_proj(y * F.silu(z))

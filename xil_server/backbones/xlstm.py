@@ -73,6 +73,14 @@ def mlstm_parallel(
     return (weights / (norm + eps)) @ v
 
 
+def _length(x: torch.Tensor, dim: int) -> int:
+    """``x.shape[dim]``, a sequence length, as a Python int. Eager it is one already; while
+    tracing this makes it a constant of the graph, as the length already is there (the causal
+    mask below, Mamba's unrolled scan), so the reshapes that take it get a constant shape
+    (batch -1) instead of the Shape, Gather, Unsqueeze and Concat nodes that work it out."""
+    return int(x.shape[dim])
+
+
 @functools.lru_cache(maxsize=16)
 def _later(n: int, device: torch.device) -> torch.Tensor:
     """(N, N) bool, True above the diagonal (s > t: masked), kept per (n, device) between
@@ -147,8 +155,8 @@ class MLSTM(TwoForms):
 
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
         """(B, N, E) -> (B, H, N, E/H)."""
-        b, n, e = x.shape
-        return x.view(b, n, self.n_heads, e // self.n_heads).transpose(1, 2)
+        dh = self.skip.numel() // self.n_heads  # ints, not traced sizes (see _length)
+        return x.view(-1, _length(x, 1), self.n_heads, dh).transpose(1, 2)
 
     def _fuse(self) -> tuple[torch.Tensor, ...]:
         """Every linear map before the cell as two Linears (weight (out, in), bias (out,)).
@@ -221,14 +229,15 @@ class MLSTM(TwoForms):
     def _output(self, cell: torch.Tensor, xc: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """cell (B, H, N, Dh), conv output xc and gate input z (B, N, E) -> (B, N, D):
         per-head norm, skip, SiLU(z) gate, down-projection."""
-        b, _, n, _ = cell.shape
-        dh = self.skip.numel() // self.n_heads  # an int, not a traced size: layer_norm needs it
+        e = self.skip.numel()
+        dh = e // self.n_heads  # an int, not a traced size: layer_norm needs it
         # self.norm (GroupNorm, one group per head) as a layer norm over each head's Dh
         # values and the per-channel affine after: the same function, and on (B*N, E) torch's
         # GroupNorm measured slower (batch 1: 16 against 12 us; 128 with backward: 3.7 against
         # 3.0 ms), onnxruntime gets one LayerNormalization instead of an InstanceNormalization
         # between reshapes.
-        normed = F.layer_norm(cell, (dh,), eps=self.norm.eps).transpose(1, 2).reshape(b, n, -1)
+        normed = F.layer_norm(cell, (dh,), eps=self.norm.eps).transpose(1, 2)
+        normed = normed.reshape(-1, _length(cell, 2), e)
         h = torch.addcmul(self.norm.bias, normed, self.norm.weight)  # (B, N, E)
         out = self.down(torch.addcmul(h, self.skip, xc) * F.silu(z))
         return self.dropout(out) if self.training else out
