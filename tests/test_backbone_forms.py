@@ -22,8 +22,9 @@ from xil_server.backbones.mamba import (
     selective_scan,
 )
 from xil_server.backbones.mamba import softplus as mamba_softplus
+from xil_server.backbones.transformer import CrossAttention, SelfAttention
 from xil_server.backbones.xlstm import MLSTM
-from xil_server.config import MambaConfig, XLSTMConfig
+from xil_server.config import MambaConfig, TransformerConfig, XLSTMConfig
 from xil_server.layers import CausalDepthwiseConv1d, reference_forms
 
 CONFIGS = {"mamba": MambaConfig(expand=1.125), "xlstm": XLSTMConfig(proj_factor=1.25)}
@@ -148,6 +149,36 @@ def test_exported_inference_form_matches_torch_at_another_batch(name: str, tmp_p
     (got,) = session.run(None, {"u": u.numpy()})
     _, reference = both_forms(module, u)
     assert_agree(torch.from_numpy(got), reference)
+
+
+class _CrossOnPrefix(nn.Module):
+    """Cross-attention from the sequence to its first five tokens, doubled: a memory of
+    another length than the queries', from the one input the export helper takes."""
+
+    def __init__(self, inner: CrossAttention) -> None:
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, u: torch.Tensor) -> torch.Tensor:
+        return self.inner(u, u[:, :5] * 2)
+
+
+@pytest.mark.parametrize("kind", ["causal", "full", "cross"])
+def test_exported_attention_matches_scaled_dot_product_attention(kind: str, tmp_path: Path) -> None:
+    """The Transformer's attention as traced (transformer.attention written out: a constant
+    scale and causal mask, softmax) exported at batch 2 and run at batch 3, against the
+    in-memory module, which runs F.scaled_dot_product_attention."""
+    torch.manual_seed(4)
+    cfg = TransformerConfig(causal=kind == "causal")
+    module = (
+        _CrossOnPrefix(CrossAttention(cfg, DIM)) if kind == "cross" else SelfAttention(cfg, DIM)
+    )
+    session = exported(module.eval(), torch.randn(2, 12, DIM), tmp_path / f"{kind}.onnx")
+    u = torch.randn(3, 12, DIM, generator=torch.Generator().manual_seed(5))
+    (got,) = session.run(None, {"u": u.numpy()})
+    with torch.no_grad():
+        want = module(u)
+    assert_agree(torch.from_numpy(got), want)
 
 
 def test_exported_softplus_is_softplus_without_its_node(tmp_path: Path) -> None:

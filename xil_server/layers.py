@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -94,6 +95,24 @@ class CausalDepthwiseConv1d(nn.Conv1d):
         for j in range(1, k):
             out = torch.addcmul(out, shifted[j], taps[j])
         return out
+
+
+def sequence_length(x: torch.Tensor, dim: int) -> int:
+    """``x.shape[dim]``, a sequence length, as a Python int. Eager it is one already; while
+    tracing this makes it a constant of the graph, as the length already is there (causal
+    masks, Mamba's unrolled scan, the conv's window index), so the reshapes that take it get
+    a constant shape (batch -1) instead of the Shape, Gather, Unsqueeze and Concat nodes that
+    work it out. Only the batch axis of an exported graph is dynamic."""
+    return int(x.shape[dim])
+
+
+@functools.lru_cache(maxsize=16)
+def later_positions(n: int, device: torch.device) -> torch.Tensor:
+    """(N, N) bool, True above the diagonal (s > t: what a causal mask hides), kept per
+    (n, device) between calls. Built from numpy, which the tracer does not record, so an
+    exported graph holds it as a constant (building it from the length took six nodes)."""
+    with torch.inference_mode(False):  # a normal tensor: usable with and without autograd
+        return torch.from_numpy(np.triu(np.ones((n, n), dtype=bool), 1)).to(device)
 
 
 def _window_index(n: int, k: int) -> torch.Tensor:

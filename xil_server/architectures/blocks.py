@@ -20,6 +20,7 @@ class AdaLNModulation(nn.Module):
 
     def __init__(self, dim: int, n: int) -> None:
         super().__init__()
+        self.dim = dim
         self.n = n
         linear = nn.Linear(dim, n * dim)
         nn.init.zeros_(linear.weight)
@@ -27,7 +28,9 @@ class AdaLNModulation(nn.Module):
         self.net = nn.Sequential(nn.SiLU(), linear)
 
     def forward(self, cond: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return self.net(cond)[:, None, :].chunk(self.n, dim=-1)
+        # split with constant sizes, not chunk: an exported chunk works its sizes out from the
+        # tensor's shape (Shape, Gather, Div, Mul, a Slice per part) where this is one Split.
+        return self.net(cond)[:, None, :].split(self.dim, dim=-1)
 
 
 class XBlock(nn.Module):

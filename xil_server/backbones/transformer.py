@@ -7,6 +7,27 @@ import torch.nn.functional as F
 from torch import nn
 
 from xil_server.config import TransformerConfig
+from xil_server.layers import later_positions, sequence_length
+
+
+def attention(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, causal: bool, dropout: float
+) -> torch.Tensor:
+    """q (B, H, N, Dh), k and v (B, H, M, Dh) -> (B, H, N, Dh): F.scaled_dot_product_attention.
+
+    While tracing (ONNX export) written out as scores, a constant causal mask, softmax and
+    a matmul: the exported SDPA works its scale and its mask out from the tensors' shapes
+    on every call (Shape, Slice, Cast, Sqrt, Div, Trilu, Expand, Equal, Where: about a dozen
+    nodes a layer), where here the scale is a number and the mask a constant of the graph,
+    whose sequence length is fixed (layers.later_positions)."""
+    if dropout > 0 or not torch.jit.is_tracing():
+        return F.scaled_dot_product_attention(q, k, v, dropout_p=dropout, is_causal=causal)
+    scale = int(q.shape[-1]) ** -0.5  # a number in the graph (the head width is fixed)
+    scores = (q * scale) @ k.transpose(-2, -1)  # (B, H, N, M)
+    if causal:
+        later = later_positions(sequence_length(q, 2), q.device)
+        scores = scores.masked_fill(later, float("-inf"))
+    return scores.softmax(-1) @ v
 
 
 class SelfAttention(nn.Module):
@@ -19,13 +40,12 @@ class SelfAttention(nn.Module):
         self.proj = nn.Linear(dim, dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        b, n, d = x.shape
+        n, d = sequence_length(x, 1), self.proj.in_features  # ints, also while tracing
         # (B, N, 3D) -> 3 x (B, H, N, D/H)
-        qkv = self.qkv(x).view(b, n, 3, self.n_heads, d // self.n_heads).permute(2, 0, 3, 1, 4)
+        qkv = self.qkv(x).view(-1, n, 3, self.n_heads, d // self.n_heads).permute(2, 0, 3, 1, 4)
         q, k, v = qkv.unbind(0)
-        drop = self.dropout if self.training else 0.0
-        out = F.scaled_dot_product_attention(q, k, v, dropout_p=drop, is_causal=self.causal)
-        return self.proj(out.transpose(1, 2).reshape(b, n, d))
+        out = attention(q, k, v, self.causal, self.dropout if self.training else 0.0)
+        return self.proj(out.transpose(1, 2).reshape(-1, n, d))
 
 
 class CrossAttention(nn.Module):
@@ -42,11 +62,10 @@ class CrossAttention(nn.Module):
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         """x (B, N, D), memory (B, M, D) -> (B, N, D)."""
-        b, n, d = x.shape
+        n, m, d = sequence_length(x, 1), sequence_length(memory, 1), self.proj.in_features
         h = self.n_heads
-        q = self.q(x).view(b, n, h, d // h).transpose(1, 2)  # (B, H, N, D/H)
-        kv = self.kv(memory).view(b, memory.shape[1], 2, h, d // h).permute(2, 0, 3, 1, 4)
+        q = self.q(x).view(-1, n, h, d // h).transpose(1, 2)  # (B, H, N, D/H)
+        kv = self.kv(memory).view(-1, m, 2, h, d // h).permute(2, 0, 3, 1, 4)
         k, v = kv.unbind(0)  # (B, H, M, D/H) each
-        drop = self.dropout if self.training else 0.0
-        out = F.scaled_dot_product_attention(q, k, v, dropout_p=drop)
-        return self.proj(out.transpose(1, 2).reshape(b, n, d))
+        out = attention(q, k, v, False, self.dropout if self.training else 0.0)
+        return self.proj(out.transpose(1, 2).reshape(-1, n, d))

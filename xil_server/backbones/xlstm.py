@@ -22,16 +22,20 @@ matrices. The two agree within float32 rounding (tests/test_backbone_forms.py).
 
 from __future__ import annotations
 
-import functools
 import math
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from xil_server.config import XLSTMConfig
-from xil_server.layers import CausalDepthwiseConv1d, DerivedWeights, TwoForms
+from xil_server.layers import (
+    CausalDepthwiseConv1d,
+    DerivedWeights,
+    TwoForms,
+    later_positions,
+    sequence_length,
+)
 
 
 def mlstm_parallel(
@@ -55,7 +59,7 @@ def mlstm_parallel(
     # cache, with a warning), and the cumulative sum as a masked sum, which inductor fuses
     # with the ops around it (a cumsum is a call of its own).
     compiling = torch.compiler.is_compiling()
-    later = (_later.__wrapped__ if compiling else _later)(q.shape[2], q.device)
+    later = (later_positions.__wrapped__ if compiling else later_positions)(q.shape[2], q.device)
     log_sig = F.logsigmoid(f_pre)
     if compiling:
         log_f = log_sig[..., None, :].masked_fill(later, 0.0).sum(-1)
@@ -71,24 +75,6 @@ def mlstm_parallel(
     # max(|sum of the row|, exp(-row_max)) is the stabilised form of max(|n_t . q_t|, 1).
     norm = torch.maximum(weights.sum(-1, keepdim=True).abs(), torch.exp(-row_max))
     return (weights / (norm + eps)) @ v
-
-
-def _length(x: torch.Tensor, dim: int) -> int:
-    """``x.shape[dim]``, a sequence length, as a Python int. Eager it is one already; while
-    tracing this makes it a constant of the graph, as the length already is there (the causal
-    mask below, Mamba's unrolled scan), so the reshapes that take it get a constant shape
-    (batch -1) instead of the Shape, Gather, Unsqueeze and Concat nodes that work it out."""
-    return int(x.shape[dim])
-
-
-@functools.lru_cache(maxsize=16)
-def _later(n: int, device: torch.device) -> torch.Tensor:
-    """(N, N) bool, True above the diagonal (s > t: masked), kept per (n, device) between
-    calls. Built from numpy, which the tracer does not record, so an exported graph holds it
-    as a constant (its sequence length is fixed, only the batch axis is dynamic; building
-    it from the length took six nodes)."""
-    with torch.inference_mode(False):  # a normal tensor: usable with and without autograd
-        return torch.from_numpy(np.triu(np.ones((n, n), dtype=bool), 1)).to(device)
 
 
 class HeadwiseLinear(nn.Module):
@@ -155,8 +141,8 @@ class MLSTM(TwoForms):
 
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
         """(B, N, E) -> (B, H, N, E/H)."""
-        dh = self.skip.numel() // self.n_heads  # ints, not traced sizes (see _length)
-        return x.view(-1, _length(x, 1), self.n_heads, dh).transpose(1, 2)
+        dh = self.skip.numel() // self.n_heads  # ints, not traced sizes (see sequence_length)
+        return x.view(-1, sequence_length(x, 1), self.n_heads, dh).transpose(1, 2)
 
     def _fuse(self) -> tuple[torch.Tensor, ...]:
         """Every linear map before the cell as two Linears (weight (out, in), bias (out,)).
@@ -237,7 +223,7 @@ class MLSTM(TwoForms):
         # 3.0 ms), onnxruntime gets one LayerNormalization instead of an InstanceNormalization
         # between reshapes.
         normed = F.layer_norm(cell, (dh,), eps=self.norm.eps).transpose(1, 2)
-        normed = normed.reshape(-1, _length(cell, 2), e)
+        normed = normed.reshape(-1, sequence_length(cell, 2), e)
         h = torch.addcmul(self.norm.bias, normed, self.norm.weight)  # (B, N, E)
         out = self.down(torch.addcmul(h, self.skip, xc) * F.silu(z))
         return self.dropout(out) if self.training else out
