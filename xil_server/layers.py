@@ -75,7 +75,7 @@ class CausalDepthwiseConv1d(nn.Conv1d):
         return self.weight[:, 0, :].T.contiguous().unbind(0)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        k, n = self.kernel_size[0], x.shape[1]
+        k, n = self.kernel_size[0], sequence_length(x, 1)
         padded = nn.functional.pad(x, (0, 0, k - 1, 0))  # zeros before the first token
         tracing = torch.jit.is_tracing()
         if tracing or (x.shape[0] * n <= self.WINDOWS_MAX_TOKENS and not torch.is_grad_enabled()):

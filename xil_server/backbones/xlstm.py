@@ -59,7 +59,8 @@ def mlstm_parallel(
     # cache, with a warning), and the cumulative sum as a masked sum, which inductor fuses
     # with the ops around it (a cumsum is a call of its own).
     compiling = torch.compiler.is_compiling()
-    later = (later_positions.__wrapped__ if compiling else later_positions)(q.shape[2], q.device)
+    mask = later_positions.__wrapped__ if compiling else later_positions
+    later = mask(sequence_length(q, 2), q.device)
     log_sig = F.logsigmoid(f_pre)
     if compiling:
         log_f = log_sig[..., None, :].masked_fill(later, 0.0).sum(-1)
