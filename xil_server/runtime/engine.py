@@ -175,18 +175,29 @@ class PolicyEngine:
             runtime: GradientRuntime = self.runtime  # type: ignore[assignment]
             denoise_vjp = lambda x_in, level: runtime.denoise_vjp(context, x_in, level)  # noqa: E731
         plan = make_plan(self.config.head, self.steps.check(steps))
-        if inpaint is None and hasattr(self.runtime, "denoise_on_device"):
-            return self._sample_on_device(plan, context, noise, batch)
+        device = self._device_runtime()
+        if inpaint is None and device is not None:
+            return self._sample_on_device(device, plan, context, noise, batch)
         return run_plan(plan, denoise, noise, batch, self.action_bounds(), inpaint, denoise_vjp)
 
+    def _device_runtime(self) -> DeviceRuntime | None:
+        """The runtime where it has a device loop (keeps x on its device: torch), else None."""
+        if hasattr(self.runtime, "denoise_on_device"):
+            return self.runtime  # type: ignore[return-value]
+        return None
+
     def _sample_on_device(
-        self, plan: SamplingPlan, context: Any, noise: NoiseSource, batch: int
+        self,
+        runtime: DeviceRuntime,
+        plan: SamplingPlan,
+        context: Any,
+        noise: NoiseSource,
+        batch: int,
     ) -> np.ndarray:
         """The whole plan on the runtime's device, one copy each way per request. The noise
         of every step is drawn up front from the requests' own generators, the same draws in
         the same order as the host loop makes them, so a seed gives the same actions on
         every device (to float rounding) and alone or batched."""
-        runtime: DeviceRuntime = self.runtime  # type: ignore[assignment]
         draws = iter(runtime.to_device(np.stack([noise() for _ in range(noise_draws(plan))])))
         denoise = lambda x_in, level: runtime.denoise_on_device(context, x_in, level)  # noqa: E731
         x = run_plan(plan, denoise, lambda: next(draws), batch, self.action_bounds())
@@ -272,24 +283,26 @@ class PolicyEngine:
     def _flight_arrays(self, on_device: bool | None) -> Arrays:
         """Where a new flight keeps x: the runtime's device (a runtime with a device loop),
         or the host."""
-        runtime = self.runtime
-        has_loop = hasattr(runtime, "denoise_on_device")
+        device = self._device_runtime()
         if on_device is None:
-            on_device = has_loop
+            on_device = device is not None
         if not on_device:
             return HOST
-        if not has_loop:
-            raise ValueError(f"the {runtime.name} runtime has no device loop to keep x on")
-        r: DeviceRuntime = runtime  # type: ignore[assignment]
-        return Arrays(r.to_device, r.to_host, r.join)
+        if device is None:
+            raise ValueError(f"the {self.runtime.name} runtime has no device loop to keep x on")
+        return Arrays(device.to_device, device.to_host, device.join)
 
     def advance(self, flight: Flight) -> Flight:
         """One denoiser call for every row of ``flight``, each at its own step (on the
         device, for a flight kept there)."""
         if flight.arrays is HOST:
             return flight.step(self.runtime.denoise)
-        runtime: DeviceRuntime = self.runtime  # type: ignore[assignment]
-        return flight.step(runtime.denoise_on_device)
+        device = self._device_runtime()
+        if device is None:
+            raise ValueError(
+                f"a flight kept on a device, and the {self.runtime.name} runtime has none"
+            )
+        return flight.step(device.denoise_on_device)
 
 
 def example_observations(

@@ -253,18 +253,24 @@ class Batcher:
         with self._cond:
             if self._closed or self._queued == 0:
                 return None
-            steps = self._turns[0]
-            queue = self._queues[steps]
+            queue = self._queues[self._turns[0]]  # only the worker pops: still first after
             if not self._fill(lambda: len(queue), queue[0].enqueued):
                 return None
-            batch = [queue.popleft() for _ in range(min(len(queue), self.max_batch_size))]
-            self._queued -= len(batch)
-            self._turns.popleft()
-            if queue:
-                self._turns.append(steps)  # the rest waits for the other step counts' turn
-            else:
-                del self._queues[steps]
-            return batch
+            return self._take_turn(self.max_batch_size)
+
+    def _take_turn(self, n: int) -> list[Job]:
+        """Up to ``n`` jobs of the step count whose turn it is (holding ``_cond``, a job
+        queued); its turn goes to the back if jobs of it are left, so the other step counts
+        go first."""
+        steps = self._turns.popleft()
+        queue = self._queues[steps]
+        jobs = [queue.popleft() for _ in range(min(len(queue), n))]
+        self._queued -= len(jobs)
+        if queue:
+            self._turns.append(steps)
+        else:
+            del self._queues[steps]
+        return jobs
 
     # ------------------------------------------------------------------ step-level batching
 
@@ -318,14 +324,7 @@ class Batcher:
                 return None
             jobs: list[Job] = []
             while len(jobs) < room and self._queued:
-                steps = self._turns.popleft()
-                queue = self._queues[steps]
-                jobs.append(queue.popleft())
-                self._queued -= 1
-                if queue:
-                    self._turns.append(steps)
-                else:
-                    del self._queues[steps]
+                jobs += self._take_turn(1)
             return jobs
 
     def _board(self, jobs: list[Job]) -> Flight | None:
@@ -425,7 +424,7 @@ class Batcher:
         for job in jobs:
             if not job.future.set_running_or_notify_cancel():
                 continue  # the client cancelled or gave up
-            if job.deadline is not None and now > job.deadline:
+            if _past(job.deadline, now):
                 fail(job, RequestError(grpc.StatusCode.DEADLINE_EXCEEDED,
                                        "deadline passed in the queue"))  # fmt: skip
                 continue
