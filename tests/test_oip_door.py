@@ -34,7 +34,6 @@ from xil_server.serving.config import ServerConfig
 from xil_server.serving.service import PolicyServer, model_health_name
 
 PEERS_VENV = ROOT / ".venv-peers"
-PEERS_REASON = f"{PEERS_VENV} is not built: `make peers` builds it (`make test` does first)"
 TOKEN = "oip-test-token"
 AUTH = (("authorization", f"Bearer {TOKEN}"),)
 MAX_ROWS = 4
@@ -118,7 +117,7 @@ def shipped(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PolicyServer]:
     server.stop()
 
 
-@pytest.mark.skipif(not (PEERS_VENV / ".installed").exists(), reason=PEERS_REASON)
+@pytest.mark.requires_env(PEERS_VENV, "peers")  # tests.conftest.require_env
 def test_tritonclient_gets_the_actions_predict_gives(shipped: PolicyServer) -> None:
     script = ROOT / "tests" / "peers" / "triton_client.py"
     command = [str(PEERS_VENV / "bin" / "python"), str(script), shipped.target]
@@ -260,7 +259,7 @@ def test_probes_are_open_and_the_rest_needs_the_token(door: PolicyServer) -> Non
 def test_reflection_lists_both_services(door: PolicyServer) -> None:
     stub = reflection_pb2_grpc.ServerReflectionStub(grpc.insecure_channel(door.target))
     request = reflection_pb2.ServerReflectionRequest(list_services="")
-    (reply,) = stub.ServerReflectionInfo(iter([request]))
+    (reply,) = stub.ServerReflectionInfo(iter([request]), metadata=AUTH)  # auth is on
     names = {s.name for s in reply.list_services_response.service}
     assert {"xil.v1.PolicyService", "inference.GRPCInferenceService"} <= names
 
@@ -432,7 +431,7 @@ def test_undecodable_and_stalled_requests(door: PolicyServer) -> None:
     assert "not a valid inference.ModelInferRequest message" in (err.details() or "")
     stalled = Stalled(channel, INFER, AUTH)  # headers, then nothing: dropped after 1 s
     try:
-        assert stalled.outcome() == grpc.StatusCode.CANCELLED
+        assert stalled.outcome() == grpc.StatusCode.DEADLINE_EXCEEDED
     finally:
         stalled.close()
 

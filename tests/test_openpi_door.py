@@ -116,10 +116,7 @@ def refused(ws: ClientConnection, frame: bytes | str) -> str:
 # --------------------------------------------------------------------------- openpi-client
 
 
-@pytest.mark.skipif(
-    not (PEERS_VENV / ".installed").exists(),
-    reason=f"{PEERS_VENV} is not built: `make peers` builds it (`make test` does first)",
-)
+@pytest.mark.requires_env(PEERS_VENV, "peers")  # tests.conftest.require_env
 def test_openpi_client_runs_a_lift_episode(door: Door) -> None:
     """openpi's WebsocketClientPolicy + ActionChunkBroker (no code of ours) solve a Lift
     episode; the first chunk they got equals xil.v1 Predict's for the same observation."""
@@ -279,6 +276,7 @@ def test_connection_limit(door: Door) -> None:
 
 def test_idle_connection_is_closed(door: Door) -> None:
     with client(door.url) as (ws, _):
+        infer(ws, GOOD)  # after the first observation, the idle timeout applies
         start = time.monotonic()
         with pytest.raises(ConnectionClosed) as closed:
             ws.recv(timeout=IDLE_S + 10)

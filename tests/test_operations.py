@@ -155,7 +155,9 @@ def test_idle_session_is_closed(local_server: PolicyServer) -> None:
         with pytest.raises(PolicyError) as info:
             session.reconnects = 0
             session.step(observation(SPEC))
-        assert info.value.code == grpc.StatusCode.CANCELLED
+        # The status names why: the idle timeout, not a bare CANCELLED.
+        assert info.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert "idle timeout" in str(info.value)
 
 
 def test_episode_reset_never_touches_another_session(local_server: PolicyServer) -> None:

@@ -24,10 +24,18 @@ import pytest
 from clients.client import PolicyClient
 from clients.realtime import RealtimeOptions
 from clients.realtime.async_ import AsyncStrategy
-from clients.realtime.base import AGGREGATORS, LatencyModel, delay_steps, hold_action
+from clients.realtime.base import (
+    AGGREGATORS,
+    STRATEGIES,
+    LatencyModel,
+    delay_steps,
+    hold_action,
+)
 from clients.realtime.bid import closest
 from clients.realtime.ensemble import ensemble_weights
-from clients.realtime.loop import smoothness
+from clients.realtime.loop import Clock, realtime_rows, realtime_summary, smoothness
+from clients.realtime.rtc import RtcStrategy
+from clients.realtime.strategies import STRATEGY_CLASSES
 from clients.sim.env import EnvOptions, env_options_for
 from clients.sim.evaluate import EvalConfig, RobosuiteSim, evaluate
 from clients.sim.runner import Episode, RunOptions, run_episode
@@ -98,7 +106,11 @@ class RecordingSim:
 
 
 def _episode(
-    target: str, model: str, horizon: int, realtime: RealtimeOptions | None
+    target: str,
+    model: str,
+    horizon: int,
+    realtime: RealtimeOptions | None,
+    execute: int | None = None,
 ) -> tuple[dict[str, Any], RecordingSim, PolicyClient]:
     client = PolicyClient(target, model=model)
     options = env_options_for(list(client.info.observations))
@@ -110,7 +122,7 @@ def _episode(
             sim,
             env,
             Episode(seed=100_000, horizon=horizon),
-            RunOptions(server=target, model=model, realtime=realtime),
+            RunOptions(server=target, model=model, realtime=realtime, execute=execute),
         )
     finally:
         sim.close(env)
@@ -122,7 +134,7 @@ def _chunk(client: PolicyClient, sim: RecordingSim, step: int) -> np.ndarray:
     return client.predict({k: sim.frames[step][k] for k in KEYS}).actions.astype(np.float64)
 
 
-def _injected(ms: float, strategy: str, **kw: Any) -> RealtimeOptions:
+def _injected(ms: float | str, strategy: str, **kw: Any) -> RealtimeOptions:
     return RealtimeOptions(strategy=strategy, inject_latency_ms=str(ms), latency="injected", **kw)
 
 
@@ -221,9 +233,12 @@ def test_bid_keeps_the_sample_closest_to_the_queue(target: str) -> None:
     _assert_rows(sim.actions[1:], [*first[0][:3], *second[best][1:3]])
 
 
-@pytest.mark.parametrize("strategy", ["sync", "async", "ensemble", "bid"])
+@pytest.mark.parametrize("strategy", sorted(STRATEGY_CLASSES))
 def test_every_strategy_runs_a_real_lift_episode(target: str, strategy: str) -> None:
-    """The shipped model over the real server, 100 ms injected (2 periods), 24 steps."""
+    """The shipped model over the real server, 100 ms injected (2 periods), 24 steps: every
+    registered strategy, so a new one cannot be missed (``STRATEGIES``, what the options and
+    the CLI accept, names the same ones)."""
+    assert set(STRATEGY_CLASSES) == set(STRATEGIES)
     report = evaluate(
         EvalConfig(
             server=target,
@@ -266,6 +281,98 @@ def test_rtc_sends_the_queue_as_prefix_and_runs_a_real_episode(
         # hard inpainting pins the frozen rows up to float32 normalize/unnormalize
         np.testing.assert_allclose(actions[:2], prefix.actions[:2], atol=1e-5)
     assert result["idle_steps"] == 2  # only while the first chunk is on its way
+
+
+def test_rtc_refuses_a_horizon_no_chunk_can_reach(
+    target: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """s actions of a chunk must run before the next request: an s beyond the actions one
+    chunk executes (the model's chunk, or --execute's) would never request."""
+    from xil_cli.main import main
+
+    argv = ["eval", "--server", target, "--model-name", "shipped", "--episodes", "1"]
+    argv += ["--realtime", "--strategy", "rtc", "--rtc-horizon", "11", "--quiet"]
+    assert main(argv) == 2  # the shipped model's chunk is 10
+    assert "--rtc-horizon 11 exceeds the 10 actions each chunk executes" in capsys.readouterr().err
+    RtcStrategy(_injected(0, "rtc", rtc_horizon=10), 10, 7)  # s = H: request once dry
+    for horizon, chunk in ((11, 10), (5, 3)):
+        with pytest.raises(
+            ValueError, match=rf"--rtc-horizon {horizon} exceeds the {chunk} actions"
+        ) as err:
+            RtcStrategy(_injected(0, "rtc", rtc_horizon=horizon), chunk, 7)
+        assert f"expected 0 (half the chunk) to {chunk}" in str(err.value)
+
+
+@pytest.mark.parametrize(("ms", "execute"), [(250, None), (200, 3)])
+def test_rtc_requests_once_dry_when_the_delay_exceeds_the_chunk(
+    target: str, ms: float, execute: int | None
+) -> None:
+    """d = ceil(ms / 50) exceeds the E actions a chunk executes (the BC chunk of 4, or
+    --execute 3): no count of executed actions reaches d, so rtc requests as soon as its
+    queue is dry and nothing is in flight, and counts the request. Request at 0 (holds
+    0..d-1), chunk 0 (E actions) at d..d+E-1; request at d+E with the queue dry and no prefix,
+    holds for d more steps, then that chunk's E actions. Before, it never requested and the
+    robot held its pose for the whole episode."""
+    d, e = delay_steps(ms, 0.05), execute or CHUNK
+    assert d > e
+    result, sim, client = _episode(target, "bc", 2 * (d + e), _injected(ms, "rtc"), execute=execute)
+    c0, c1 = _chunk(client, sim, 0)[:e], _chunk(client, sim, d + e)[:e]
+    assert (result["requests"], result["idle_steps"]) == (2, 2 * d)
+    assert result["delay_beyond_chunk_requests"] == 2
+    summary = realtime_summary([result, result])
+    assert summary["delay_beyond_chunk_requests"] == 4
+    cfg = {"strategy": "rtc", "latency": "injected", "inject_latency_ms": str(ms)}
+    rows = dict(realtime_rows({"realtime": summary, "config": {"realtime": cfg}}))
+    assert rows["delay beyond chunk"].startswith("4 requests made once the queue was dry")
+    after = hold_action(c0[-1].astype(np.float32), 7)
+    _assert_rows(sim.actions, [hold_action(None, 7)] * d + list(c0) + [after] * d + list(c1))
+
+
+def test_rtc_plans_with_past_delays_not_the_next_draw() -> None:
+    """Under uniform latency the clock's expected delay is the largest delay of the last 5
+    requests (before the first, the delay of the latency's mean, 250 ms: 5 periods), never
+    the next request's own draw, which no strategy can know."""
+    clock = Clock(_injected("uniform:0:500", "rtc"), 0.05, seed=3)
+    rng = np.random.default_rng([0, 3])  # the clock's seeding: latency_seed, episode seed
+    seen: list[float] = []
+    differs = 0
+    for _ in range(12):
+        draw = float(rng.uniform(0, 500))
+        estimate = delay_steps(max(seen[-5:]), 0.05) if seen else 5
+        assert clock.expected_delay() == estimate
+        differs += estimate != delay_steps(draw, 0.05)
+        assert clock.record(0.0) == delay_steps(draw, 0.05)  # the request's own delay
+        seen.append(draw)
+    assert differs >= 3  # the future draw would have told rtc something else
+
+
+def test_rtc_prefix_delay_is_the_estimate_of_past_delays(
+    target: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Through the loop: each prefix's d is the estimate from the delays of the requests
+    before it (capped by the prefix length), whatever the request's own draw turns out."""
+    from clients.realtime.loop import EpisodeServer
+
+    prefixes: list[Any] = []
+    original = EpisodeServer.chunk
+
+    def chunk(self: EpisodeServer, obs: dict[str, np.ndarray], prefix: Any = None) -> np.ndarray:
+        prefixes.append(prefix)
+        return original(self, obs, prefix)
+
+    monkeypatch.setattr(EpisodeServer, "chunk", chunk)
+    result, _, _ = _episode(target, "beso", 40, _injected("uniform:10:190", "rtc"))
+    effective = result["effective_latencies_ms"]
+    assert len(prefixes) == result["requests"] == len(effective)
+    differs = 0
+    for j, prefix in enumerate(prefixes):
+        if prefix is None:  # a dry queue: nothing to continue
+            continue
+        estimate = delay_steps(max(effective[max(0, j - 5) : j]), 0.05) if j else 2
+        rows = len(prefix.actions)
+        assert prefix.delay == min(estimate, rows), j
+        differs += min(delay_steps(effective[j], 0.05), rows) != prefix.delay
+    assert differs > 0  # the request's own draw would have given another d
 
 
 def test_aggregators_are_lerobots() -> None:

@@ -83,6 +83,8 @@ SERVE_FLAGS = {
     "tls_client_ca": "tls.client_ca",
     "drain_s": "drain_s",
     "openpi_port": "openpi.port",
+    "openpi_origin": "openpi.origins",
+    "reflection": "reflection.enabled",
 }
 
 
@@ -513,6 +515,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drain-s", type=float, help="grace for in-flight work on SIGTERM")
     p.add_argument(
         "--openpi-port", type=int, help="also serve openpi's websocket protocol (0: a free port)"
+    )
+    p.add_argument(
+        "--openpi-origin",
+        action="append",
+        help="a browser origin the websocket door accepts (repeat for more); by default only "
+        "clients that send no Origin header (robots, openpi-client)",
+    )
+    p.add_argument(
+        "--no-reflection",
+        dest="reflection",
+        action="store_const",
+        const=False,
+        help="do not serve gRPC server reflection (grpcurl then needs the .proto files)",
     )
     add_set(p, "any other config field, e.g. --set sessions.max_sessions=8")
     p.add_argument(

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from clients.realtime.base import STRATEGIES, RealtimeOptions
+from clients.realtime.rtc import BEYOND
 from clients.sim.runner import wilson_interval
 from clients.sim.tasks import task_spec
 from xil_cli.realtime import LATENCIES_MS
@@ -143,6 +144,9 @@ def cell_stats(cell: dict[str, Any]) -> dict[str, Any]:
         "jump_max": max((r["jump_max"] for r in rows), default=math.nan),
         "jump_mean": _mean([r["jump_mean"] for r in rows]),
         "jerk_rms": _mean([r["jerk_rms"] for r in rows]),
+        "requests": sum(r["requests"] for r in rows),
+        # rtc: requests made once the queue was dry, the expected delay beyond the chunk
+        BEYOND: sum(r.get(BEYOND, 0) for r in rows),
     }
 
 
@@ -178,6 +182,21 @@ def table(stats: list[dict[str, Any]], cfg: StudyConfig) -> list[str]:
             f"{s['jump_mean']:.3f} | {s['jerk_rms']:.0f} |"
         )
     return lines
+
+
+def notes(stats: list[dict[str, Any]]) -> list[str]:
+    """What the table cannot show: the cells whose rtc requests had the expected delay
+    beyond the chunk, so they were made once the queue was dry (docs/realtime.md)."""
+    beyond = [s for s in stats if s.get(BEYOND)]
+    if not beyond:
+        return []
+    cells = "; ".join(
+        f"{s['strategy']} at {s['latency_ms']:g} ms: {s[BEYOND]} of {s['requests']}" for s in beyond
+    )
+    return [
+        "Requests made with the expected delay beyond the chunk (no count of executed actions "
+        f"reaches it, so rtc requested once the queue was dry): {cells}."
+    ]
 
 
 def plot(stats: list[dict[str, Any]], cfg: StudyConfig) -> list[Path]:
@@ -295,6 +314,7 @@ def write_results(cfg: StudyConfig, stats: list[dict[str, Any]], model: dict[str
         "",
         *table(stats, cfg),
         "",
+        *(line for note in notes(stats) for line in (note, "")),
         *(f"![{p.stem}]({p.name})" for p in pngs),
         "",
     ]

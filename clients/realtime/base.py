@@ -96,6 +96,10 @@ class LatencyModel:
             raise ValueError(f"injected latency {spec!r}: HIGH is below LOW")
         return cls(kind, *values)
 
+    def mean(self) -> float:
+        """The configured latency: fixed, the middle of uniform's range, normal's mean."""
+        return (self.a + self.b) / 2 if self.kind == "uniform" else self.a
+
     def draw(self, rng: np.random.Generator) -> float:
         if self.kind == "fixed":
             return self.a
@@ -144,7 +148,8 @@ def hold_action(last: np.ndarray | None, action_dim: int) -> np.ndarray:
 @dataclass(frozen=True)
 class Now:
     """What a strategy knows when it decides to request: the clock's step, the requests in
-    flight and the delay (control periods) the next request is expected to take."""
+    flight and the delay (control periods) the next request is expected to take, estimated
+    from the past requests' delays (``clients.realtime.loop.Clock.expected_delay``)."""
 
     step: int
     in_flight: int
@@ -194,6 +199,10 @@ class Strategy(ABC):
     @abstractmethod
     def next_action(self) -> np.ndarray | None:
         """The action of this step (consumed), or None when there is none: hold."""
+
+    def counters(self) -> dict[str, int]:
+        """Counts of this strategy's own events in the episode, added to its report row."""
+        return {}
 
 
 class QueueStrategy(Strategy):

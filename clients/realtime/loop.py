@@ -32,6 +32,7 @@ from clients.realtime.base import (
     delay_steps,
     hold_action,
 )
+from clients.realtime.rtc import BEYOND
 from clients.realtime.strategies import make_strategy
 
 if TYPE_CHECKING:  # the runner imports this module: no cycle at run time
@@ -106,37 +107,43 @@ class _InFlight:
     chunks: list[np.ndarray]
 
 
+# The expected delay is the largest of the last DELAY_WINDOW requests' delays.
+DELAY_WINDOW = 5
+
+
 class Clock:
-    """Latency accounting of one episode: the injected draws (seeded by the episode) and the
-    delay in control periods of each request."""
+    """Latency accounting of one episode: the injected draws (seeded by the episode), the
+    delay in control periods of each request, and the delay a strategy can expect of the next
+    one, estimated from the past ones (``expected_delay``)."""
 
     def __init__(self, options: RealtimeOptions, period_s: float, seed: int) -> None:
         self.options, self.period_s = options, period_s
         self.model = LatencyModel.parse(options.inject_latency_ms)
         self.rng = np.random.default_rng([options.latency_seed, seed])
-        self.next_injected = self.model.draw(self.rng)  # drawn ahead: rtc plans with it
-        self.last_measured = 0.0
         self.measured_ms: list[float] = []
         self.effective_ms: list[float] = []
         self.delays: list[int] = []
 
-    def _latency(self, measured_ms: float) -> float:
-        counted = measured_ms if self.options.latency == "measured" else 0.0
-        return self.next_injected + counted
-
     def expected_delay(self) -> int:
-        """The delay of the next request: its injected draw plus the last round trip."""
-        return delay_steps(self._latency(self.last_measured), self.period_s)
+        """The delay the next request is expected to take: the largest delay of the last
+        ``DELAY_WINDOW`` requests (conservative: with a d too short, actions that still
+        execute from the old chunk are not frozen and the splice lands where the new chunk
+        was only guided; one too long freezes more of the prefix); before the
+        first request, the delay of the injected latency's mean (the configured latency, no
+        round trip measured yet). Never the next request's own draw, which no robot knows."""
+        if self.delays:
+            return max(self.delays[-DELAY_WINDOW:])
+        return delay_steps(self.model.mean(), self.period_s)
 
     def record(self, measured_ms: float) -> int:
-        """A request took ``measured_ms``: its delay in control periods."""
-        latency = self._latency(measured_ms)
+        """A request took ``measured_ms``: its delay in control periods, with its injected
+        draw (drawn now, one per request in order, so an episode reproduces)."""
+        counted = measured_ms if self.options.latency == "measured" else 0.0
+        latency = self.model.draw(self.rng) + counted
         delay = delay_steps(latency, self.period_s)
         self.measured_ms.append(measured_ms)
         self.effective_ms.append(latency)
         self.delays.append(delay)
-        self.next_injected = self.model.draw(self.rng)
-        self.last_measured = measured_ms
         return delay
 
 
@@ -225,6 +232,7 @@ def run_realtime_episode(
         "idle_steps": timeline.idle,
         "requests": len(clock.delays),
         "mean_delay_steps": float(np.mean(clock.delays)) if clock.delays else 0.0,
+        **strategy.counters(),
         **timeline.smoothness(period),
     }
 
@@ -265,6 +273,12 @@ def realtime_summary(episodes: list[dict[str, Any]]) -> dict[str, Any]:
         "jump_max": max((e["jump_max"] for e in episodes), default=math.nan),
         "jump_mean": _mean([e["jump_mean"] for e in episodes]),
         "jerk_rms": _mean([e["jerk_rms"] for e in episodes]),
+        # rtc: requests made once the queue was dry, the expected delay beyond the chunk
+        **(
+            {BEYOND: sum(e.get(BEYOND, 0) for e in episodes)}
+            if any(BEYOND in e for e in episodes)
+            else {}
+        ),
     }
 
 
@@ -280,6 +294,8 @@ def realtime_rows(report: dict[str, Any]) -> list[tuple[str, str]]:
         ("delay", f"{rt['mean_delay_steps']:.2f} control periods per request"),
         ("jump max / mean", f"{rt['jump_max']:.3f} / {rt['jump_mean']:.3f}"),
         ("jerk rms", f"{rt['jerk_rms']:.1f} / s^2"),
+        *([("delay beyond chunk", f"{rt[BEYOND]} requests made once the queue was dry "
+            "(docs/realtime.md)")] if rt.get(BEYOND) else []),
     ]  # fmt: skip
 
 

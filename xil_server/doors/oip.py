@@ -23,9 +23,10 @@ user's view; the wire layout below is what ``tritonclient.grpc`` sends and reads
 
 from __future__ import annotations
 
+import functools
 import json
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent import futures
 from dataclasses import dataclass
 from typing import Any
@@ -516,7 +517,8 @@ class OpenInferenceDoor:
             return [row(0)]
         later = [self.pool.submit(row, i) for i in range(1, rows)]
         outcomes: list[Answer | RequestError] = []
-        for i, step in enumerate(_results(row, later)):
+        internal = functools.partial(self.servicer._internal, "ModelInfer")
+        for i, step in enumerate(_results(row, later, internal)):
             if isinstance(step, RequestError):
                 step = RequestError(step.code, f"row {i} of {rows}: {step.message}")
             outcomes.append(step)
@@ -526,17 +528,32 @@ class OpenInferenceDoor:
         return [o for o in outcomes if isinstance(o, Answer)]
 
 
+SHUT_DOWN = "the server is shutting down: this row was not run"
+
+
+def _outcome(
+    get: Callable[[], Answer], internal: Callable[[Exception], RequestError]
+) -> Answer | RequestError:
+    """``get()``'s answer or its refusal; a row the pool cancelled (at shutdown) is
+    UNAVAILABLE, any other error INTERNAL (``internal``), so one row's fate never stops the
+    others from being waited for."""
+    try:
+        return get()
+    except RequestError as err:
+        return err
+    except futures.CancelledError:
+        return RequestError(grpc.StatusCode.UNAVAILABLE, SHUT_DOWN)
+    except Exception as err:
+        return internal(err)
+
+
 def _results(
-    first: Any, later: Sequence[futures.Future[Answer]]
+    first: Callable[[int], Answer],
+    later: Sequence[futures.Future[Answer]],
+    internal: Callable[[Exception], RequestError],
 ) -> Iterator[Answer | RequestError]:
     """Row 0 (run here, now), then each pooled row's outcome; every row is waited for, so
-    none outlives the call."""
-    try:
-        yield first(0)
-    except RequestError as err:
-        yield err
+    none outlives the call, whatever any of them raised."""
+    yield _outcome(lambda: first(0), internal)
     for future in later:
-        try:
-            yield future.result()
-        except RequestError as err:
-            yield err
+        yield _outcome(future.result, internal)

@@ -20,9 +20,14 @@ T > 1 a message holds either whole windows (T, *frame), as ``Predict`` takes the
 frame per key, which joins the connection's last T frames (the first repeated until there
 are T, as a StreamActions session does).
 
-Hostile clients: a message larger than the gRPC request limit is never read (websockets
-closes with 1009, naming both sizes), a connection limit (HTTP 503 at the handshake), an
-idle timeout (the first message included), text frames and undecodable msgpack refused.
+Hostile clients (docs/operations.md, "Security model"): the server's TLS certificate and
+client-CA policy (``wss://``), tokens, and browser ``Origin`` headers refused unless listed
+(cross-site websocket hijacking); a message larger than the gRPC request limit is never read
+(websockets closes with 1009, naming both sizes); a cap on open connections (HTTP 503 at the
+handshake) and on TCP connections still in their handshake (closed at once); the first
+observation within the server's ``first_message_s``, later ones within the idle timeout, and
+an optional maximum lifetime; text frames, undecodable msgpack and msgpack declaring more
+objects than any served model's request holds refused.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from __future__ import annotations
 import asyncio
 import http
 import logging
+import ssl
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -44,10 +50,12 @@ from websockets.exceptions import ConnectionClosed
 from websockets.frames import CloseCode
 from websockets.http11 import Request, Response
 from websockets.protocol import State
+from websockets.typing import Origin
 
 from xil import msgpack_arrays
 from xil.tensors import TensorError, TensorTooLarge
 from xil_server.serving.auth import accepted
+from xil_server.serving.calls import RateLimitedLog
 from xil_server.serving.config import OPENPI_REQUEST_KEYS, ConfigError, OpenpiConfig
 from xil_server.serving.service import Caller, ModelHandle, PolicyServicer
 from xil_server.serving.sessions import Session
@@ -271,17 +279,64 @@ class _Connection:
         )
 
 
+class _Handshakes:
+    """TCP connections in their opening handshake, capped: each holds a file descriptor, and
+    a thousand half-sent handshakes would take a process with the common 1024-descriptor
+    limit to where it cannot accept even a health check. Counted on the event loop's thread
+    alone (no lock)."""
+
+    def __init__(self, cap: int, refusals: RateLimitedLog) -> None:
+        self.cap = cap
+        self.count = 0
+        self.refused = 0
+        self.refusals = refusals
+
+    def connection_type(self) -> type[ServerConnection]:
+        handshakes = self
+
+        class Counted(ServerConnection):
+            async def handshake(self, *args: Any, **kwargs: Any) -> None:
+                if handshakes.count >= handshakes.cap:
+                    handshakes.refused += 1
+                    handshakes.refusals.warning(
+                        "openpi door: %d connections in their handshake already (the cap): "
+                        "closed one from %s",
+                        handshakes.cap,
+                        self.remote_address,
+                    )
+                    raise ConnectionRefusedError("too many handshakes")  # websockets aborts
+                handshakes.count += 1
+                try:
+                    await super().handshake(*args, **kwargs)
+                finally:
+                    handshakes.count -= 1
+
+        return Counted
+
+
 class OpenpiDoor:
     """The websocket server: its own thread and event loop; requests on a thread pool of
-    ``max_connections`` threads (a connection has at most one request in flight)."""
+    ``max_connections`` threads (a connection has at most one request in flight).
+    ``tls``: the gRPC port's certificate and client-CA policy, served as ``wss://``."""
 
     def __init__(
-        self, servicer: PolicyServicer, config: OpenpiConfig, host: str, tokens: frozenset[str]
+        self,
+        servicer: PolicyServicer,
+        config: OpenpiConfig,
+        host: str,
+        tokens: frozenset[str],
+        tls: ssl.SSLContext | None = None,
     ) -> None:
         self.servicer = servicer
         self.config = config
         self.host = (config.host or host).strip("[]")  # asyncio takes "::", not "[::]"
         self.tokens = tokens
+        self.tls = tls
+        self.refusals = RateLimitedLog()
+        self.handshakes = _Handshakes(config.max_handshakes, self.refusals)
+        # The first observation comes as soon as gRPC's first message must (one bound for
+        # every door), unless the operator gives this door its own.
+        self.first_observation_s = config.first_observation_s or servicer.config.first_message_s
         self.ready = False  # set once every model has warmed up
         self.port: int | None = None
         self._pool = futures.ThreadPoolExecutor(config.max_connections, thread_name_prefix="openpi")
@@ -296,7 +351,10 @@ class OpenpiDoor:
     @property
     def url(self) -> str:
         host = self.host if self.host not in ("0.0.0.0", "::") else "127.0.0.1"
-        return f"ws://[{host}]:{self.port}" if ":" in host else f"ws://{host}:{self.port}"
+        scheme = "wss" if self.tls is not None else "ws"
+        return (
+            f"{scheme}://[{host}]:{self.port}" if ":" in host else f"{scheme}://{host}:{self.port}"
+        )
 
     def start(self) -> int:
         """Listen; returns the bound port. A taken port is a ConfigError naming it."""
@@ -324,8 +382,13 @@ class OpenpiDoor:
             # websockets closes such a connection with 1009 (message too big).
             max_size=self.servicer.request_limit,
             max_queue=2,  # a client has one request in flight: two frames bound its memory
-            open_timeout=self.servicer.config.first_message_s,
+            open_timeout=self.servicer.config.first_message_s,  # TLS and HTTP handshakes
             close_timeout=CLOSE_TIMEOUT_S,
+            # Browsers always send Origin, robots and openpi-client never do: a web page the
+            # operator did not list cannot drive the policy (HTTP 403 at the handshake).
+            origins=[None, *map(Origin, self.config.origins)],
+            ssl=self.tls,
+            create_connection=self.handshakes.connection_type(),
             logger=log,
         )
 
@@ -340,7 +403,10 @@ class OpenpiDoor:
         return None
 
     def _refuse(self, connection: ServerConnection, code: http.HTTPStatus, text: str) -> Response:
-        grpc_code = "UNAUTHENTICATED" if code == http.HTTPStatus.UNAUTHORIZED else "UNAVAILABLE"
+        grpc_code = {
+            http.HTTPStatus.UNAUTHORIZED: "UNAUTHENTICATED",
+            http.HTTPStatus.BAD_REQUEST: "INVALID_ARGUMENT",
+        }.get(code, "UNAVAILABLE")
         self.servicer.metrics.responses.labels(METHOD, grpc_code).inc()
         return connection.respond(code, text + "\n")
 
@@ -356,7 +422,19 @@ class OpenpiDoor:
         if status is not None:
             return self._refuse(connection, http.HTTPStatus.SERVICE_UNAVAILABLE, status)
         if self.tokens:
-            header = request.headers.get("Authorization")
+            headers = request.headers.get_all("Authorization")
+            if len(headers) > 1:
+                self.refusals.warning(
+                    "openpi door: %d Authorization headers from %s: refused",
+                    len(headers),
+                    connection.remote_address,
+                )
+                return self._refuse(
+                    connection,
+                    http.HTTPStatus.BAD_REQUEST,
+                    f"{len(headers)} Authorization headers: send exactly one",
+                )
+            header = headers[0] if headers else None
             if header is None:
                 return self._refuse(
                     connection,
@@ -402,14 +480,30 @@ class OpenpiDoor:
         finally:
             self._connections.discard(ws)
 
+    def _next_wait(self, first: bool, end: float | None) -> tuple[float, str]:
+        """How long to wait for the next observation, and the close reason if none comes."""
+        if first:
+            wait, why = self.first_observation_s, "no observation within {:g} s of connecting"
+        else:
+            wait, why = self.config.idle_timeout_s, "no observation for {:g} s"
+        why = why.format(wait)
+        if end is not None and end - time.monotonic() < wait:
+            wait = max(0.0, end - time.monotonic())
+            why = f"the connection's lifetime of {self.config.max_lifetime_s:g} s is over"
+        return wait, why
+
     async def _serve_connection(self, ws: ServerConnection, connection: _Connection) -> None:
-        idle = self.config.idle_timeout_s
+        lifetime = self.config.max_lifetime_s
+        end = time.monotonic() + lifetime if lifetime is not None else None
         alive = lambda: ws.state is State.OPEN  # noqa: E731 (read from the pool's thread)
+        first = True
         while True:
+            wait, why = self._next_wait(first, end)
+            first = False
             try:
-                raw = await asyncio.wait_for(ws.recv(), idle)
+                raw = await asyncio.wait_for(ws.recv(), wait)
             except asyncio.TimeoutError:
-                await ws.close(CloseCode.GOING_AWAY, f"no observation for {idle:g} s")
+                await ws.close(CloseCode.GOING_AWAY, why)
                 return
             if self.servicer.draining.is_set():
                 await ws.close(CloseCode.GOING_AWAY, "the server is draining: reconnect elsewhere")

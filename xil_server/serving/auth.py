@@ -1,9 +1,10 @@
 """Bearer-token authentication as a server interceptor.
 
-Clients send ``authorization: Bearer <token>`` metadata. Health checks and reflection stay
-open, so load balancers and grpcurl work without a token, and so do the methods the server
-names in ``open_methods`` (the Open Inference Protocol's ServerLive and ServerReady); every
-PolicyService method needs one. The decision is made from the call's metadata, before the call is handed a thread or
+Clients send ``authorization: Bearer <token>`` metadata. Health checks stay open, so load
+balancers and Kubernetes probes work without a token, and so do the methods the server names
+in ``open_methods`` (the Open Inference Protocol's ServerLive and ServerReady); every other
+method needs one, reflection included (it describes the whole API, and each stream holds a
+thread: ``grpcurl -H 'authorization: Bearer <token>'``). The decision is made from the call's metadata, before the call is handed a thread or
 its message is read (gRPC runs interceptors when the call arrives).
 """
 
@@ -15,7 +16,7 @@ from typing import Any
 
 import grpc
 
-OPEN_PREFIXES = ("/grpc.health.v1.", "/grpc.reflection.")
+OPEN_PREFIXES = ("/grpc.health.v1.",)
 
 
 def _token(metadata: Any) -> str | None:

@@ -10,8 +10,12 @@ a message (authenticated or not) could hold every slot and every thread. So the 
   INVALID_ARGUMENT, not grpcio's traceback);
 * caps the PolicyService calls holding an RPC thread below ``max_workers`` (:class:`Limit`),
   keeping a share of the threads for health checks;
-* cancels a call whose message has not arrived within ``first_message_s`` (:class:`Watchdog`);
-* admits work (``max_concurrent_rpcs``) only once its message arrived.
+* cancels a call whose message has not arrived within ``first_message_s`` (:class:`Watchdog`),
+  with a status that names the bound;
+* admits work (``max_concurrent_rpcs``) only once its message arrived;
+* answers health probes (open to anyone) from a small waiting room where a silent probe gives
+  way to a newer one (:class:`BoundedUnary`), so message-less probes cannot starve real ones;
+* bounds reflection streams (:class:`BoundedStream`): a cap, an idle and a total lifetime.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import itertools
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -43,6 +48,16 @@ class Limit:
 
     @contextmanager
     def hold(self) -> Iterator[None]:
+        release = self.acquire()
+        try:
+            yield
+        finally:
+            release()
+
+    def acquire(self) -> Callable[[], None]:
+        """Take one; returns its release, which only the first call performs (a stream's
+        slot is released by its handler and by gRPC's termination callback, whichever
+        comes first: grpcio may drop a cancelled stream's generator without closing it)."""
         with self._lock:
             if self._count >= self.cap:
                 raise RequestError(
@@ -50,15 +65,37 @@ class Limit:
                     f"the server's limit of {self.cap} {self.what} is reached: retry later",
                 )
             self._count += 1
-        try:
-            yield
-        finally:
+        released = threading.Event()
+
+        def release() -> None:
             with self._lock:
-                self._count -= 1
+                if not released.is_set():
+                    released.set()
+                    self._count -= 1
+
+        return release
 
     def __len__(self) -> int:
         with self._lock:
             return self._count
+
+
+Status = tuple[grpc.StatusCode, str]
+
+
+def cancel(context: grpc.ServicerContext, status: Status | None = None) -> None:
+    """End ``context``'s call now, from any thread. With ``status``, the client gets that
+    code and message instead of a bare CANCELLED: grpcio's public ``cancel`` takes neither,
+    so this reaches the call object it wraps (``grpc_call_cancel_with_status``), and falls
+    back to the public ``cancel`` where a grpcio release lacks it."""
+    call = getattr(getattr(context, "_rpc_event", None), "call", None)
+    if status is not None and call is not None:
+        try:
+            call.cancel(status[0].value[0], status[1])
+            return
+        except (TypeError, AttributeError):
+            pass
+    context.cancel()
 
 
 class Watchdog:
@@ -67,18 +104,21 @@ class Watchdog:
 
     def __init__(self) -> None:
         self._heap: list[tuple[float, int]] = []
-        self._contexts: dict[int, grpc.ServicerContext] = {}
+        self._contexts: dict[int, tuple[grpc.ServicerContext, Status | None]] = {}
         self._ids = itertools.count()
         self._cond = threading.Condition()
         self._thread = threading.Thread(target=self._run, name="first-message", daemon=True)
         self._thread.start()
 
     @contextmanager
-    def bound(self, context: grpc.ServicerContext, seconds: float) -> Iterator[None]:
-        """Cancel ``context`` if the block has not finished within ``seconds``."""
+    def bound(
+        self, context: grpc.ServicerContext, seconds: float, status: Status | None = None
+    ) -> Iterator[None]:
+        """Cancel ``context`` (with ``status``, see :func:`cancel`) if the block has not
+        finished within ``seconds``."""
         key = next(self._ids)
         with self._cond:
-            self._contexts[key] = context
+            self._contexts[key] = (context, status)
             entry = (time.monotonic() + seconds, key)
             heapq.heappush(self._heap, entry)
             if self._heap[0] is entry:  # only an earlier deadline needs the thread awake
@@ -91,7 +131,7 @@ class Watchdog:
 
     def cancel_all(self) -> None:
         with self._cond:
-            contexts = list(self._contexts.values())
+            contexts = [context for context, _ in self._contexts.values()]
         for context in contexts:
             context.cancel()
 
@@ -106,9 +146,9 @@ class Watchdog:
                     timeout = self._heap[0][0] - time.monotonic() if self._heap else None
                     self._cond.wait(timeout=timeout)
                 _, key = heapq.heappop(self._heap)
-                context = self._contexts.pop(key, None)
-            if context is not None:
-                context.cancel()
+                entry = self._contexts.pop(key, None)
+            if entry is not None:
+                cancel(*entry)
 
 
 class RateLimitedLog:
@@ -132,12 +172,26 @@ class RateLimitedLog:
         log.warning(message + more, *args)
 
 
+def late(bound_s: float, what: str = "the request message") -> Status:
+    """The status of a call whose message did not arrive in time: it names the bound."""
+    return (
+        grpc.StatusCode.DEADLINE_EXCEEDED,
+        f"{what} did not arrive within {bound_s:g} s; the call was dropped",
+    )
+
+
 def first_message(
-    requests: Iterator[bytes], context: grpc.ServicerContext, watchdog: Watchdog, bound_s: float
+    requests: Iterator[bytes],
+    context: grpc.ServicerContext,
+    watchdog: Watchdog,
+    bound_s: float,
+    what: str = "the request message",
 ) -> bytes | None:
     """The call's first request message, or None if the client ended the call without one.
-    Cancelled (DEADLINE_EXCEEDED to the caller) when it does not arrive within ``bound_s``."""
-    with watchdog.bound(context, bound_s):
+    Cancelled (DEADLINE_EXCEEDED to the caller, the message naming ``bound_s``) when it
+    does not arrive within ``bound_s``."""
+    status = late(bound_s, what)
+    with watchdog.bound(context, bound_s, status):
         try:
             return next(requests)
         except StopIteration:
@@ -146,10 +200,7 @@ def first_message(
             pass
     if context.is_active():
         return None  # half-closed without a message
-    raise RequestError(
-        grpc.StatusCode.DEADLINE_EXCEEDED,
-        f"the request message did not arrive within {bound_s:g} s; the call was dropped",
-    )
+    raise RequestError(*status)
 
 
 def parse(message_type: Any, raw: bytes | None, method: str, limit: int) -> Any:
@@ -201,18 +252,62 @@ def raw_handlers(service: str, unary: Methods, streams: Methods) -> grpc.Generic
     return grpc.method_handlers_generic_handler(service, handlers)
 
 
+class WaitingRoom:
+    """At most ``cap`` calls waiting for their message; a call that finds the room full
+    takes the place of the one that has waited longest, which is cancelled. For calls open to
+    anyone (health probes): an honest probe sends its empty message with its headers and
+    waits microseconds, so silent probes, however many, only ever push each other out; a
+    fixed cap would let 16 of them refuse every real probe for as long as they wait."""
+
+    EVICTED: Status = (
+        grpc.StatusCode.RESOURCE_EXHAUSTED,
+        "a newer call took this call's place while it had not sent its request message",
+    )
+
+    def __init__(self, cap: int) -> None:
+        self.cap = cap
+        self._waiting: OrderedDict[int, grpc.ServicerContext] = OrderedDict()
+        self._ids = itertools.count()
+        self._lock = threading.Lock()
+        self.evicted = 0
+
+    @contextmanager
+    def enter(self, context: grpc.ServicerContext) -> Iterator[None]:
+        key = next(self._ids)
+        with self._lock:
+            oldest = None
+            if len(self._waiting) >= self.cap:
+                _, oldest = self._waiting.popitem(last=False)
+                self.evicted += 1
+            self._waiting[key] = context
+        if oldest is not None:
+            cancel(oldest, self.EVICTED)
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._waiting.pop(key, None)
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._waiting)
+
+
 class BoundedUnary(grpc.ServerInterceptor):
     """The same protection for unary methods the server does not register itself (health's
     ``Check``, open to anyone): converted to the stream shape, so the call gets a thread
-    without waiting for its message, the message must arrive within ``bound_s``, and at
-    most ``cap`` such calls hold a thread at once (the threads PolicyService never takes).
-    Other methods pass through unchanged."""
+    without waiting for its message, the message must arrive within ``bound_s``, while it
+    waits the call sits in a :class:`WaitingRoom` of ``cap`` places (a silent probe gives way
+    to a newer one), and it is counted (at most ``cap`` answered at once, on the threads
+    PolicyService never takes) only once its message arrived. Other methods pass through
+    unchanged."""
 
     def __init__(self, methods: tuple[str, ...], watchdog: Watchdog, bound_s: float, cap: int):
         self.methods = methods
         self.watchdog = watchdog
         self.bound_s = bound_s
-        self.limit = Limit(cap, "concurrent health checks")
+        self.waiting = WaitingRoom(max(1, cap // 2))
+        self.limit = Limit(max(1, cap - cap // 2), "concurrent health checks")
 
     def intercept_service(self, continuation, handler_call_details):
         handler = continuation(handler_call_details)
@@ -223,10 +318,11 @@ class BoundedUnary(grpc.ServerInterceptor):
 
         def behavior(requests: Iterator[bytes], context: grpc.ServicerContext) -> Iterator[Any]:
             try:
-                with self.limit.hold():
+                with self.waiting.enter(context):
                     raw = first_message(requests, context, self.watchdog, self.bound_s)
-                    if raw is None:
-                        raise RequestError(grpc.StatusCode.INVALID_ARGUMENT, "no request message")
+                if raw is None:
+                    raise RequestError(grpc.StatusCode.INVALID_ARGUMENT, "no request message")
+                with self.limit.hold():
                     try:
                         request = deserialize(raw) if deserialize else raw
                     except Exception:
@@ -237,6 +333,82 @@ class BoundedUnary(grpc.ServerInterceptor):
             except RequestError as err:
                 context.abort(err.code, err.message)
                 raise AssertionError("unreachable") from None
+
+        return grpc.stream_stream_rpc_method_handler(
+            behavior, request_deserializer=None, response_serializer=handler.response_serializer
+        )
+
+
+class BoundedStream(grpc.ServerInterceptor):
+    """Streams the server does not register itself (reflection: grpcurl's, each one holding
+    an RPC thread while open), bounded: at most ``cap`` open at once (and each one of the
+    PolicyService calls' ``threads``, so the health checks' share stays free), every message
+    within ``idle_s`` of the last (the first within ``idle_s`` of the call), and the whole
+    stream within ``lifetime_s``. Refusals and expiries are statuses naming the bound."""
+
+    def __init__(
+        self,
+        prefix: str,
+        watchdog: Watchdog,
+        threads: Limit,
+        cap: int,
+        idle_s: float,
+        lifetime_s: float,
+    ) -> None:
+        self.prefix = prefix
+        self.watchdog = watchdog
+        self.threads = threads
+        self.limit = Limit(cap, "open reflection streams")
+        self.idle_s = idle_s
+        self.lifetime_s = lifetime_s
+
+    def intercept_service(self, continuation, handler_call_details):
+        handler = continuation(handler_call_details)
+        if (
+            handler is None
+            or not handler_call_details.method.startswith(self.prefix)
+            or handler.stream_stream is None
+        ):
+            return handler
+        inner, deserialize = handler.stream_stream, handler.request_deserializer
+        expired: Status = (
+            grpc.StatusCode.DEADLINE_EXCEEDED,
+            f"a reflection stream is open at most {self.lifetime_s:g} s: open a new one",
+        )
+
+        def messages(requests: Iterator[bytes], context: grpc.ServicerContext) -> Iterator[Any]:
+            while True:
+                raw = first_message(
+                    requests, context, self.watchdog, self.idle_s, "the next reflection request"
+                )
+                if raw is None:
+                    return
+                try:
+                    yield deserialize(raw) if deserialize else raw
+                except Exception:
+                    raise RequestError(
+                        grpc.StatusCode.INVALID_ARGUMENT, "undecodable reflection request"
+                    ) from None
+
+        def behavior(requests: Iterator[bytes], context: grpc.ServicerContext) -> Iterator[Any]:
+            releases: list[Callable[[], None]] = []
+            try:
+                releases.append(self.limit.acquire())
+                releases.append(self.threads.acquire())
+            except RequestError as err:
+                for release in releases:
+                    release()
+                context.abort(err.code, err.message)
+            for release in releases:
+                context.add_callback(release)
+            try:
+                with self.watchdog.bound(context, self.lifetime_s, expired):
+                    yield from inner(messages(requests, context), context)
+            except RequestError as err:
+                context.abort(err.code, err.message)
+            finally:
+                for release in releases:
+                    release()
 
         return grpc.stream_stream_rpc_method_handler(
             behavior, request_deserializer=None, response_serializer=handler.response_serializer

@@ -7,6 +7,7 @@ from here only: no request can make the server load a file.
 from __future__ import annotations
 
 import json
+import ssl
 from pathlib import Path
 from typing import Any, Literal
 
@@ -28,7 +29,31 @@ class TLSConfig(Strict):
             path = getattr(self, name)
             if path is not None and not Path(path).is_file():
                 raise ValueError(f"tls.{name}: {path} is not a file")
+        self.server_context()  # a bad file is named at start-up, not as a failed bind
         return self
+
+    def server_context(self) -> ssl.SSLContext:
+        """The same certificate, key and client-CA policy for doors outside gRPC (the
+        websocket door): TLS 1.2 or later, client certificates required when ``client_ca``
+        is set. Raises ValueError naming the file that does not load."""
+        context = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+        context.minimum_version = ssl.TLSVersion.TLSv1_2
+        try:
+            context.load_cert_chain(self.cert, self.key)
+        except (ssl.SSLError, OSError) as err:
+            raise ValueError(
+                f"tls.cert {self.cert} / tls.key {self.key}: not a PEM certificate chain and "
+                f"its private key ({err})"
+            ) from None
+        if self.client_ca is not None:
+            try:
+                context.load_verify_locations(cafile=self.client_ca)
+            except (ssl.SSLError, OSError) as err:
+                raise ValueError(
+                    f"tls.client_ca {self.client_ca}: not a PEM CA certificate ({err})"
+                ) from None
+            context.verify_mode = ssl.CERT_REQUIRED
+        return context
 
 
 class BatchingConfig(Strict):
@@ -47,6 +72,16 @@ class BatchingConfig(Strict):
         "step: requests join and leave a running batch between denoising steps "
         "(step-level batching, docs/operations.md)",
     )
+
+
+class ReflectionConfig(Strict):
+    """gRPC server reflection (grpcurl): it needs the token when authentication is on, and
+    each stream holds an RPC thread while open, so streams are bounded."""
+
+    enabled: bool = Field(True, description="serve grpc.reflection; false: not registered")
+    max_streams: int = Field(4, ge=1, description="reflection streams open at once")
+    idle_s: float = Field(10.0, gt=0, description="a stream silent this long is closed")
+    lifetime_s: float = Field(60.0, gt=0, description="a stream is closed after this long")
 
 
 class SessionLimits(Strict):
@@ -81,11 +116,32 @@ class OpenpiConfig(Strict):
         "unused for it",
     )
     max_connections: int = Field(64, ge=1, description="open websocket connections")
+    max_handshakes: int = Field(
+        64,
+        ge=1,
+        description="TCP connections still in their opening handshake; beyond, a new one is "
+        "closed at once (each holds a file descriptor)",
+    )
     idle_timeout_s: float = Field(
         300.0,
         gt=0,
-        description="a connection with no observation for this long (the first one included) "
-        "is closed",
+        description="a connection with no observation for this long is closed (the first "
+        "observation must come within the server's first_message_s)",
+    )
+    first_observation_s: float | None = Field(
+        None,
+        gt=0,
+        description="the first observation must arrive this soon after connecting; None: the "
+        "server's first_message_s",
+    )
+    max_lifetime_s: float | None = Field(
+        None, gt=0, description="a connection is closed after this long; None: no limit"
+    )
+    origins: tuple[str, ...] = Field(
+        (),
+        description="browser origins allowed to connect (e.g. https://lab.example.org); "
+        "requests without an Origin header (robots, openpi-client) are always accepted, "
+        "and by default only those",
     )
 
     @model_validator(mode="after")
@@ -99,6 +155,12 @@ class OpenpiConfig(Strict):
             raise ValueError(f"key_map: {', '.join(twice)} named by more than one openpi name")
         if any(not k or not v for k, v in self.key_map.items()):
             raise ValueError("key_map: names must not be empty")
+        bad = [o for o in self.origins if not o or o == "*" or "://" not in o]
+        if bad:
+            raise ValueError(
+                f"origins: {', '.join(map(repr, bad))}: give whole origins such as "
+                "https://lab.example.org (no wildcard: a wildcard is every web page)"
+            )
         return self
 
 
@@ -166,6 +228,7 @@ class ServerConfig(Strict):
     )
     batching: BatchingConfig = BatchingConfig()
     sessions: SessionLimits = SessionLimits()
+    reflection: ReflectionConfig = ReflectionConfig()
     auth_tokens: tuple[str, ...] = Field((), description="accepted bearer tokens; empty: no auth")
     auth_token_file: Path | None = Field(None, description="one accepted token per line")
     tls: TLSConfig | None = None

@@ -68,11 +68,33 @@ def return_large_buffers() -> bool:
     return mallopt((M_ARENA_MAX, 1), (M_MMAP_THRESHOLD, LARGE_BUFFER_BYTES))
 
 
+def raise_open_files_limit() -> tuple[int, int]:
+    """Raise this process's soft limit on open files to its hard limit and return (soft,
+    hard) as they are then. Every connection, finished or half-open, holds a descriptor;
+    the common soft default of 1024 is reached by a thousand half-sent handshakes, after
+    which even a health check cannot be accepted. The hard limit is the operator's (ulimit
+    -Hn, a container's nofile): this never goes past it."""
+    try:
+        import resource
+    except ImportError:  # not on this platform (Windows): nothing to raise
+        return (-1, -1)
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if hard == resource.RLIM_INFINITY or soft < hard:
+        target = hard if hard != resource.RLIM_INFINITY else max(soft, 1 << 20)
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+        except (ValueError, OSError) as err:
+            log.warning("cannot raise the open-files limit from %d to %d: %s", soft, target, err)
+    return resource.getrlimit(resource.RLIMIT_NOFILE)
+
+
 def serve(config: ServerConfig, ready_file: Path | None = None) -> None:
     """``config.threads``: the runtime's intra-op threads, 1 by default: at batch 1 a second
     thread gains little, and when a simulator or another process shares the cores, spinning
     threads are many times slower (README)."""
     return_large_buffers()
+    soft, _ = raise_open_files_limit()
+    log.info("open files: at most %d", soft)
     server = PolicyServer(load_models(config), config).start()
     for name, handle in server.models.items():
         components = "+".join(handle.engine.config.components().values())

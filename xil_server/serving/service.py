@@ -33,6 +33,7 @@ from xil_server.samplers import StepRangeError
 from xil_server.serving.auth import TokenAuthInterceptor
 from xil_server.serving.batcher import Batcher, Job, wait_result
 from xil_server.serving.calls import (
+    BoundedStream,
     BoundedUnary,
     Limit,
     RateLimitedLog,
@@ -59,6 +60,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("xil.serve")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
+REFLECTION_PREFIX = "/grpc.reflection."  # v1alpha, and v1 where grpcio-reflection serves it
 T = TypeVar("T")
 WARM_UP_S = 600.0  # the warm-up's wait for its first batch (a slow model on a busy machine)
 
@@ -465,12 +467,18 @@ class PolicyServicer:
     def stream_actions(
         self, requests: Iterator[bytes], context: grpc.ServicerContext
     ) -> Iterator[pb.StreamResponse]:
+        """A session opens only once its first message arrived and parsed: a stream that
+        never sends one is closed at the smaller of ``first_message_s`` and the session idle
+        timeout, one whose first message is not a StreamRequest gets INVALID_ARGUMENT; in
+        both cases with a status naming why, and no session was ever counted."""
+        bound = min(self.config.first_message_s, self.config.sessions.idle_timeout_s)
         try:
             with self.threads.hold(), self.in_flight():
                 self._refuse_if_draining()
-                first = self._first(requests, context)
-                if first is None:
+                raw = first_message(requests, context, self.watchdog, bound, "the first request")
+                if raw is None:
                     return  # the client closed without sending anything
+                first = parse(pb.StreamRequest, raw, "StreamActions", self.request_limit)
                 sid = self.sessions.open(context)
                 try:
                     stream = _Stream(self, context, sid)
@@ -494,13 +502,18 @@ class _Stream:
         self.handle: ModelHandle | None = None
         self.session: Session | None = None
 
-    def respond(self, raw: bytes) -> pb.StreamResponse:
-        """The response to one request message; a refusal is an in-stream Error and the
-        session lives on (the refused request changed nothing)."""
+    def respond(self, raw: bytes | pb.StreamRequest) -> pb.StreamResponse:
+        """The response to one request message (raw, or the first one, already parsed); a
+        refusal is an in-stream Error and the session lives on (the refused request changed
+        nothing)."""
         servicer = self.servicer
         servicer.sessions.touch(self.sid)
         try:
-            request = parse(pb.StreamRequest, raw, "StreamActions", servicer.request_limit)
+            request = (
+                raw
+                if isinstance(raw, pb.StreamRequest)
+                else parse(pb.StreamRequest, raw, "StreamActions", servicer.request_limit)
+            )
             response = self._dispatch(request)
             servicer.metrics.child(servicer.metrics.responses, "StreamActions", "OK").inc()
             return response
@@ -598,6 +611,9 @@ class PolicyServer:
 
         # The Open Inference Protocol (KServe v2 / Triton) on the same port: xil_server/doors/oip.py
         self.oip = oip.OpenInferenceDoor(self.servicer, self.health)
+        self.receive_limit = min(
+            config.max_message_bytes, max(self.servicer.request_limit, self.oip.infer_limit)
+        )
         # No maximum_concurrent_rpcs: grpcio would count calls from their arrival, before
         # authentication and before their message (calls.py); the servicer limits instead.
         self.executor = futures.ThreadPoolExecutor(
@@ -607,17 +623,23 @@ class PolicyServer:
             self.executor,
             interceptors=self._interceptors(),
             options=[
-                ("grpc.max_receive_message_length", config.max_message_bytes),
+                # No request larger than the largest any door takes is buffered: grpc-core
+                # refuses it (RESOURCE_EXHAUSTED) before it holds the bytes.
+                ("grpc.max_receive_message_length", self.receive_limit),
                 ("grpc.max_send_message_length", config.max_message_bytes),
                 ("grpc.so_reuseport", 0),
+                # A TCP connection that has not finished its TLS/HTTP2 handshake in time is
+                # closed (grpc-core's default is 120 s: one file descriptor each meanwhile).
+                ("grpc.server_handshake_timeout_ms", int(config.first_message_s * 1000)),
             ],
         )
         self.server.add_generic_rpc_handlers((self.servicer.handlers(), *self.oip.handlers()))
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
-        reflection.enable_server_reflection(
-            (SERVICE_NAME, oip.SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME),
-            self.server,
-        )
+        if config.reflection.enabled:
+            reflection.enable_server_reflection(
+                (SERVICE_NAME, oip.SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME),
+                self.server,
+            )
         self.openpi = self._openpi_door()  # before _bind: a failed bind closes it
         self.port = self._bind(f"{config.host}:{config.port}")
         self.metrics_port: int | None = None
@@ -628,7 +650,10 @@ class PolicyServer:
             return None
         from xil_server.doors.openpi import OpenpiDoor  # it imports this module
 
-        return OpenpiDoor(self.servicer, self.config.openpi, self.config.host, self.config.tokens())
+        tls = self.config.tls.server_context() if self.config.tls is not None else None
+        return OpenpiDoor(
+            self.servicer, self.config.openpi, self.config.host, self.config.tokens(), tls
+        )
 
     def _handle(self, name: str, engine: PolicyEngine) -> ModelHandle:
         def on_health(serving: bool) -> None:
@@ -665,16 +690,30 @@ class PolicyServer:
             min(1.0, self.config.first_message_s),
             self.config.health_reserve,
         )
+        bounded = [health_check]
+        if self.config.reflection.enabled:
+            limits = self.config.reflection
+            bounded.append(
+                BoundedStream(
+                    REFLECTION_PREFIX,
+                    self.servicer.watchdog,
+                    self.servicer.threads,
+                    limits.max_streams,
+                    limits.idle_s,
+                    limits.lifetime_s,
+                )
+            )
         tokens = self.config.tokens()
         if not tokens:
             if self.config.auth_configured():  # the config validator refuses this first
                 raise ConfigError("authentication is configured but no token was found")
-            return [health_check]
+            return bounded
         refused = self.metrics.responses
         auth = TokenAuthInterceptor(
             tokens, lambda m: refused.labels(m, "UNAUTHENTICATED").inc(), oip.OPEN_METHODS
         )
-        return [health_check, auth]
+        # Authentication first: a refused call holds no reflection slot.
+        return [health_check, auth, *bounded[1:]]
 
     def _bind(self, address: str) -> int:
         tls = self.config.tls

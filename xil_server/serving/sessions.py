@@ -12,7 +12,10 @@ import grpc
 import numpy as np
 
 from xil.v1 import policy_pb2 as pb
+from xil_server.serving.calls import cancel
 from xil_server.serving.validation import RequestError, echo, invalid
+
+DEADLINE_EXCEEDED = grpc.StatusCode.DEADLINE_EXCEEDED
 
 
 def chunk_generator(seed: int, frame_index: int) -> np.random.Generator:
@@ -102,6 +105,10 @@ class SessionRegistry:
         self._contexts: dict[int, grpc.ServicerContext] = {}
         self._next_id = 0
         self._stop = threading.Event()
+        self._idle_message = (
+            f"no request for {idle_timeout_s:g} s (the server's idle timeout): the session "
+            "was closed"
+        )
         self._reaper = threading.Thread(target=self._reap, name="session-reaper", daemon=True)
         self._reaper.start()
 
@@ -152,8 +159,8 @@ class SessionRegistry:
             items = list(self._contexts.items())
             idle = {sid for sid, t in self._last_seen.items() if now - t > self.idle_timeout_s}
         for sid, context in items:
-            if sid in idle:
-                context.cancel()  # ends the stream; its handler's finally closes it too
+            if sid in idle:  # ends the stream; its handler's finally closes it too
+                cancel(context, (DEADLINE_EXCEEDED, self._idle_message))
             if sid in idle or not context.is_active():
                 self.close(sid)
 
