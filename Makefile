@@ -59,11 +59,18 @@ libero-demo: install libero
 
 test: lint pytest
 
-# The LIBERO tests need .venv-libero; where it cannot be built (no registry) they are skipped,
-# with the reason in pytest's summary, and the rest still runs.
+# The LIBERO tests need .venv-libero, the openpi-client and tritonclient ones .venv-peers. Where
+# one cannot be built (no registry) its tests skip, with the reason in pytest's summary, and the
+# rest still runs. Under CI=true (.ci/run) a failed build fails the run, and a test whose
+# environment is missing fails instead of skipping (tests/conftest.py, require_env).
+# $(call side_env,TARGET,TESTS): make TARGET, else say that TESTS skip (or, under CI, fail).
+side_env = $(MAKE) $(1) || if [ "$(CI)" = true ]; then \
+	echo "make $(1) failed, and CI=true: $(2) may not be skipped" >&2; exit 1; \
+	else echo "make $(1) failed: $(2) will be skipped"; fi
+
 pytest: install
-	$(MAKE) libero || echo "make libero failed: tests/test_libero.py will be skipped"
-	$(MAKE) peers || echo "make peers failed: the openpi-client and tritonclient tests will be skipped"
+	$(call side_env,libero,the LIBERO tests)
+	$(call side_env,peers,the openpi-client and tritonclient tests)
 	$(PY) -m pytest -q
 
 lint: install

@@ -9,7 +9,8 @@ goes first alternates, ``benchmarks.runtimes.time_pair``): torch ``eager``, and 
 ``reduce-overhead`` (``graphs``: CUDA graphs). Whole predictions are timed: normalization,
 encoder, every denoising step, one copy to the host at the end (docs/gpu.md).
 
-The paper's own figure (an NVIDIA GPU) is printed beside each row as ``paper_ms``.
+The paper's own figure (an NVIDIA GPU) is printed beside each row as ``paper_ms``, for the
+step counts its table has (``--steps`` may ask for others).
 Writes results/benchmarks/gpu_<device type>.json (gpu_cuda.json, gpu_cpu.json).
 
     python -m benchmarks.gpu --device cuda --compile [--seconds 3]
@@ -68,6 +69,8 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     parser.add_argument("--size", choices=("paper", "tiny"), default="paper")
     parser.add_argument("--seconds", type=float, default=3.0, help="per step count")
     parser.add_argument("--min-runs", type=int, default=10)
+    parser.add_argument("--steps", type=int, nargs="+", default=list(STEPS),
+                        help="the rows' denoising step counts (default: the paper's)")  # fmt: skip
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--out-dir", type=Path, default=None, help="default results/benchmarks")
     args = parser.parse_args(argv)
@@ -86,7 +89,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
             "candidates": list(engines),
         }
         print(f"{'steps':>6}" + "".join(f"{n + ' p50':>16}" for n in engines) + f"{'paper':>10}")
-        for steps in STEPS:
+        for steps in args.steps:
             times = time_pair(engines, 1, args.seconds, args.min_runs, steps)
             p50 = {name: float(np.median(t)) for name, t in times.items()}
             for name, value in p50.items():
@@ -95,10 +98,12 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
                     result[f"steps_{steps}_{name}_over_eager_ratio"] = round(
                         value / p50["eager"], 3
                     )
-            result[f"steps_{steps}_paper_ms"] = PAPER_MS[steps]
+            paper = PAPER_MS.get(steps)
+            if paper is not None:
+                result[f"steps_{steps}_paper_ms"] = paper
             result[f"steps_{steps}_runs"] = len(times["eager"])
             row = "".join(f"{v:>14.2f}ms" for v in p50.values())
-            print(f"{steps:>6}{row}{PAPER_MS[steps]:>8.1f}ms")
+            print(f"{steps:>6}{row}" + (f"{paper:>8.1f}ms" if paper is not None else f"{'-':>10}"))
     write_result(f"gpu_{args.device.split(':')[0]}", result, args.out_dir)
     return result
 

@@ -178,3 +178,43 @@ def server(tiny_engine: PolicyEngine) -> Iterator[str]:
     srv = PolicyServer({"tiny": tiny_engine}, ServerConfig(port=0)).start()
     yield srv.target
     srv.stop()
+
+
+# ------------------------------------------------ the side environments `make` builds
+
+# A test that needs .venv-peers or .venv-libero skips, saying how to build it, where that
+# environment is not built; under CI=true it fails instead, so that a CI run whose `make
+# peers` or `make libero` did not build cannot pass with those tests silently skipped.
+
+
+def under_ci() -> bool:
+    import os  # here, not at the top: this block is appended to the fixtures above
+
+    return os.environ.get("CI") == "true"
+
+
+def require_env(path: Path, what: str) -> None:
+    """Go on only where the virtual environment ``path`` is built (``make WHAT`` stamps it
+    with ``.installed``); elsewhere skip with the reason, or fail under CI=true. Callable in
+    a test or fixture, or at a module's top (the module skips, or fails to collect); as a
+    mark, ``@pytest.mark.requires_env(PATH, WHAT)`` calls it before the test's fixtures."""
+    if (path / ".installed").exists():
+        return
+    reason = f"{path} is not built: `make {what}` builds it (`make test` does first)"
+    if under_ci():
+        pytest.fail(f"{reason}; CI=true, so this fails instead of skipping", pytrace=False)
+    pytest.skip(reason, allow_module_level=True)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line(
+        "markers",
+        "requires_env(path, what): needs the virtual environment PATH (`make WHAT`): "
+        "skipped without it, failed under CI=true (tests.conftest.require_env)",
+    )
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    for mark in item.iter_markers("requires_env"):
+        require_env(*mark.args, **mark.kwargs)
