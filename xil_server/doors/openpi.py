@@ -280,36 +280,43 @@ class _Connection:
 
 
 class _Handshakes:
-    """TCP connections in their opening handshake, capped: each holds a file descriptor, and
-    a thousand half-sent handshakes would take a process with the common 1024-descriptor
-    limit to where it cannot accept even a health check. Counted on the event loop's thread
+    """TCP connections in their opening handshake, at most ``cap``: each holds a file
+    descriptor, and a thousand half-sent handshakes would take a process with the common
+    1024-descriptor limit to where it cannot accept even a health check. A connection that
+    finds the cap reached takes the place of the one that has been in its handshake longest,
+    which is closed: an honest client finishes its handshake in milliseconds, so half-sent
+    ones only ever push each other out, never a real client. Kept on the event loop's thread
     alone (no lock)."""
 
     def __init__(self, cap: int, refusals: RateLimitedLog) -> None:
         self.cap = cap
-        self.count = 0
-        self.refused = 0
+        self.pending: dict[int, ServerConnection] = {}  # insertion order: oldest first
+        self.evicted = 0
         self.refusals = refusals
+
+    def _make_room(self) -> None:
+        while len(self.pending) >= self.cap:
+            oldest = self.pending.pop(next(iter(self.pending)))
+            self.evicted += 1
+            self.refusals.warning(
+                "openpi door: %d connections in their handshake (the cap): closed the oldest, "
+                "from %s",
+                self.cap,
+                oldest.remote_address,
+            )
+            oldest.transport.abort()
 
     def connection_type(self) -> type[ServerConnection]:
         handshakes = self
 
         class Counted(ServerConnection):
             async def handshake(self, *args: Any, **kwargs: Any) -> None:
-                if handshakes.count >= handshakes.cap:
-                    handshakes.refused += 1
-                    handshakes.refusals.warning(
-                        "openpi door: %d connections in their handshake already (the cap): "
-                        "closed one from %s",
-                        handshakes.cap,
-                        self.remote_address,
-                    )
-                    raise ConnectionRefusedError("too many handshakes")  # websockets aborts
-                handshakes.count += 1
+                handshakes._make_room()
+                handshakes.pending[id(self)] = self
                 try:
                     await super().handshake(*args, **kwargs)
                 finally:
-                    handshakes.count -= 1
+                    handshakes.pending.pop(id(self), None)
 
         return Counted
 
