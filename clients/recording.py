@@ -15,6 +15,8 @@ returned, and its simulator, which records what is executed; the loop itself is 
 from __future__ import annotations
 
 import datetime
+import math
+import reprlib
 import time
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -212,15 +214,45 @@ def open_episode(options: Any, info: Any, episode: Any) -> Iterator[Recorder | _
 
 # --- reading ------------------------------------------------------------------------------
 
+# What one message of a recording may declare (msgpack_arrays.Limits): a header with the
+# model's info, the evaluation's options and free-form metadata, or a frame of the model's
+# observations; far beyond what the writer writes, far below what would cost a reader.
+LIMITS = msgpack_arrays.Limits(
+    max_array_len=1 << 12, max_map_len=1 << 10, max_str_len=16 << 20, max_containers=1 << 13
+)
+MAX_DEPTH = 16  # nesting levels of a header value (json.dumps recurses once per level)
+
+# The header's fields (docs/recordings.md) and their types. Every other value in it (the
+# evaluation's options, the episode's label, the model's free-form maps) must be a plain
+# msgpack value: what ``xil replay --info`` prints as JSON.
 HEADER_FIELDS = {
     "format": str,
     "version": int,
+    "created": str,
     "model": dict,
     "task": str,
     "session": dict,
     "episode": dict,
+    "options": dict,
 }
 SESSION_FIELDS = {"model": str, "instruction": str, "seed": int}
+EPISODE_FIELDS = {"seed": int, "horizon": int}
+# The model's PolicyInfo (model_info): what a reader needs, and the types of the rest.
+MODEL_FIELDS = {"action_dim": int, "chunk_length": int}
+MODEL_OPTIONAL = {
+    "model": str,
+    "version": str,
+    "obs_history": int,
+    "control_rate_hz": float,
+    "min_denoising_steps": int,
+    "max_denoising_steps": int,
+    "default_denoising_steps": int,
+    "components": dict,
+    "runtime": str,
+    "action_low": float,
+    "action_high": float,
+    "metadata": dict,
+}
 
 
 @dataclass(frozen=True)
@@ -229,7 +261,7 @@ class Frame:
     predict: bool
     observations: dict[str, np.ndarray]  # key -> *frame (as sent)
     chunk: np.ndarray | None  # (chunk_length, action_dim) float32; None when predict is False
-    executed: np.ndarray  # (n, action_dim): the actions executed after this frame
+    executed: np.ndarray  # (n <= chunk_length, action_dim) float64: executed after this frame
     round_trip_ms: float
     inference_ms: float | None
 
@@ -241,24 +273,41 @@ class Recording:
     footer: dict[str, Any] | None  # None: the episode did not finish (the writer crashed)
 
 
+@dataclass(frozen=True)
+class _Layout:
+    """What the header says every frame holds."""
+
+    specs: dict[str, tuple[str, tuple[int, ...]]]  # observation -> (dtype name, frame shape)
+    action_dim: int
+    chunk_length: int
+    horizon: int
+
+
 def read(path: Path) -> Recording:
     """Read and check a whole recording; anything wrong raises RecordingError naming the
     file and the frame."""
     messages = _messages(path)
     try:
-        head = _header(next(messages, None))
-        specs = _specs(head["model"])
+        head, layout = _header(next(messages, None))
         frames: list[Frame] = []
         footer = None
+        executed = 0  # actions, all frames so far
         for message in messages:
             if footer is not None:
                 raise RecordingError(
                     f"a message follows the footer (after frame {len(frames) - 1})"
                 )
-            if isinstance(message, dict) and message.get("kind") == "footer":
-                footer = _footer(message, len(frames))
-            else:
-                frames.append(_frame(message, len(frames), specs))
+            if _kind(message) == "footer":
+                footer = _footer(message, len(frames), executed)
+                continue
+            frame = _frame(message, len(frames), layout)
+            executed += len(frame.executed)
+            if executed > layout.horizon:
+                raise RecordingError(
+                    f"frame {frame.index}: {executed} actions executed, beyond the episode's "
+                    f"horizon of {layout.horizon}"
+                )
+            frames.append(frame)
     except RecordingError as err:
         raise RecordingError(f"{path}: {err}") from None
     return Recording(head, frames, footer)
@@ -270,7 +319,7 @@ def _messages(path: Path) -> Iterator[Any]:
     with Path(path).open("rb") as stream:
         count = 0
         try:
-            for message in msgpack_arrays.unpack_stream(stream):
+            for message in msgpack_arrays.unpack_stream(stream, limits=LIMITS):
                 yield message
                 count += 1
         except tensors.TensorError as err:
@@ -291,21 +340,45 @@ def _bad_message(count: int, err: Exception) -> str:
     return f"frame {count - 1} (or the footer) is unreadable or cut short ({err}); {whole}"
 
 
-def _header(message: Any) -> dict[str, Any]:
-    if not isinstance(message, dict) or message.get("kind") != "header":
+def _header(message: Any) -> tuple[dict[str, Any], _Layout]:
+    """The header, checked, and what it says the frames hold."""
+    if _kind(message) != "header":
         raise RecordingError("the first message is not a recording header")
-    if message.get("format") != FORMAT:
-        raise RecordingError(f"format {message.get('format')!r}, {FORMAT!r} expected")
-    if message.get("version") != VERSION:
+    if not (isinstance(message.get("format"), str) and message["format"] == FORMAT):
+        raise RecordingError(f"format {_short(message.get('format'))}, {FORMAT!r} expected")
+    if not (_is(message.get("version"), int) and message["version"] == VERSION):
         raise RecordingError(
-            f"format version {message.get('version')!r}; this reader reads version {VERSION}"
+            f"format version {_short(message.get('version'))}; this reader reads version {VERSION}"
         )
     _fields(message, HEADER_FIELDS, "header")
     _fields(message["session"], SESSION_FIELDS, "header session")
-    steps = message["session"].get("denoising_steps")
-    if steps is not None and not _is(steps, int):
-        raise RecordingError(f"header session denoising_steps is {steps!r}, an int or nil expected")
-    return message
+    _optional(message["session"], {"denoising_steps": int}, "header session", nil=True)
+    _fields(message["episode"], EPISODE_FIELDS, "header episode")
+    _optional(message["episode"], {"task": str, "init_state": int}, "header episode")
+    model = message["model"]
+    specs = _specs(model)
+    _fields(model, MODEL_FIELDS, "header model")
+    _optional(model, MODEL_OPTIONAL, "header model")
+    for name in ("action_dim", "chunk_length"):
+        if model[name] < 1:
+            raise RecordingError(f"header model: {name} is {model[name]}, at least 1 expected")
+    rate = model.get("control_rate_hz", 0.0)
+    if not (math.isfinite(rate) and rate >= 0):
+        raise RecordingError(
+            f"header model: control_rate_hz is {rate}, a finite number >= 0 expected"
+        )
+    for name in ("components", "metadata"):
+        for key, value in model.get(name, {}).items():
+            if not (isinstance(key, str) and isinstance(value, str)):
+                raise RecordingError(
+                    f"header model {name}: {_short(key)} -> {_describe(value)}, a map of "
+                    "strings to strings expected"
+                )
+    layout = _Layout(
+        specs, model["action_dim"], model["chunk_length"], message["episode"]["horizon"]
+    )
+    _plain(message, "header", 0)  # the rest: nothing --info could not print
+    return message, layout
 
 
 def _specs(model: dict[str, Any]) -> dict[str, tuple[str, tuple[int, ...]]]:
@@ -313,10 +386,24 @@ def _specs(model: dict[str, Any]) -> dict[str, tuple[str, tuple[int, ...]]]:
     specs = model.get("observations")
     if not isinstance(specs, list) or not all(isinstance(o, dict) for o in specs):
         raise RecordingError("header: model observations is not a list of {name, dtype, shape}")
-    out = {}
+    out: dict[str, tuple[str, tuple[int, ...]]] = {}
     for spec in specs:
         _fields(spec, {"name": str, "dtype": str, "shape": list}, "header model observation")
-        out[spec["name"]] = (spec["dtype"], tuple(spec["shape"]))
+        where = f"header model observation {_short(spec['name'])}"
+        if spec["name"] in out:
+            raise RecordingError(f"{where}: declared twice")
+        if spec["dtype"] not in tensors.DTYPES:
+            raise RecordingError(
+                f"{where}: dtype {_short(spec['dtype'])}, one of {', '.join(tensors.DTYPES)} "
+                "expected"
+            )
+        shape = spec["shape"]
+        if len(shape) > tensors.MAX_RANK or not all(_is(d, int) and d >= 0 for d in shape):
+            raise RecordingError(
+                f"{where}: shape {_short(shape)}, a list of at most {tensors.MAX_RANK} "
+                "integers >= 0 expected"
+            )
+        out[spec["name"]] = (spec["dtype"], tuple(shape))
     return out
 
 
@@ -330,31 +417,61 @@ def _observations(
         )
     if set(observations) != set(specs):
         raise RecordingError(
-            f"{where}: observations {sorted(map(str, observations))}, the model declares "
+            f"{where}: observations {_short(sorted(map(str, observations)))}, the model declares "
             f"{sorted(specs)}"
         )
     for key, (dtype, shape) in specs.items():
         value = observations[key]
         if not isinstance(value, np.ndarray) or (value.dtype.name, value.shape) != (dtype, shape):
-            got = (
-                f"{value.dtype.name} {value.shape}"
-                if isinstance(value, np.ndarray)
-                else repr(value)
-            )
             raise RecordingError(
-                f"{where}: observation {key!r} is {got}, the model declares {dtype} {shape}"
+                f"{where}: observation {key!r} is {_describe(value)}, the model declares "
+                f"{dtype} {shape}"
             )
     return observations
 
 
-def _fields(message: dict[str, Any], fields: dict[str, type], where: str) -> None:
-    for name, kind in fields.items():
+def _describe(value: Any) -> str:
+    """What arrived, short: an array's dtype and shape, else the type (never the value,
+    which may be megabytes)."""
+    if isinstance(value, np.ndarray):
+        return f"{value.dtype.name} {value.shape}"
+    if isinstance(value, np.generic):
+        return f"a numpy {value.dtype.name}"
+    return "nil" if value is None else type(value).__name__
+
+
+def _kind_of(value: Any) -> str:
+    """What arrived where a plain value was expected."""
+    return f"an array {_describe(value)}" if isinstance(value, np.ndarray) else _describe(value)
+
+
+_REPR = reprlib.Repr()  # a value quoted in an error: a few levels, items and characters
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxdict = 3, 8, 8
+_REPR.maxstring = _REPR.maxother = 60
+
+
+def _short(value: Any) -> str:
+    return _REPR.repr(value)
+
+
+def _fields(message: dict[str, Any], fields: Mapping[str, type], where: str) -> None:
+    """``message`` has each of ``fields``, of its type."""
+    for name in fields:
         if name not in message:
             raise RecordingError(f"{where}: field {name!r} is missing")
+    _optional(message, fields, where)
+
+
+def _optional(
+    message: dict[str, Any], fields: Mapping[str, type], where: str, nil: bool = False
+) -> None:
+    """Each of ``fields`` that ``message`` has is of its type (or nil, where ``nil``)."""
+    for name, kind in fields.items():
+        if name not in message or (nil and message[name] is None):
+            continue
         if not _is(message[name], kind):
             raise RecordingError(
-                f"{where}: field {name!r} is {type(message[name]).__name__}, {kind.__name__} "
-                "expected"
+                f"{where}: field {name!r} is {_kind_of(message[name])}, {kind.__name__} expected"
             )
 
 
@@ -366,26 +483,63 @@ def _is(value: Any, kind: type) -> bool:
     return isinstance(value, kind)
 
 
-def _frame(message: Any, index: int, specs: dict[str, tuple[str, tuple[int, ...]]]) -> Frame:
+def _kind(message: Any) -> Any:
+    """A message's ``kind`` (None when it is not a map with a string kind)."""
+    kind = message.get("kind") if isinstance(message, dict) else None
+    return kind if isinstance(kind, str) else None
+
+
+def _plain(value: Any, where: str, depth: int) -> None:
+    """``value`` holds only nil, booleans, numbers, strings, lists and maps with string keys
+    (what JSON can print), nested at most MAX_DEPTH levels."""
+    if value is None or isinstance(value, bool | int | float | str):
+        return
+    if depth >= MAX_DEPTH:
+        raise RecordingError(f"{where} is nested deeper than {MAX_DEPTH} levels")
+    if isinstance(value, list):
+        for i, item in enumerate(value):
+            _plain(item, f"{where}[{i}]", depth + 1)
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise RecordingError(
+                    f"{where}: key {_short(key)} is {_describe(key)}, str expected"
+                )
+            _plain(item, f"{where} {key!r}" if depth else f"{where} {key}", depth + 1)
+    else:
+        raise RecordingError(
+            f"{where} is {_kind_of(value)}, a plain msgpack value expected (nil, a bool, "
+            "number or string, or a list or map of them)"
+        )
+
+
+def _frame(message: Any, index: int, layout: _Layout) -> Frame:
     where = f"frame {index}"
-    if not isinstance(message, dict) or message.get("kind") != "frame":
+    if _kind(message) != "frame":
         raise RecordingError(f"{where}: not a frame message")
-    if message.get("index") != index:
-        raise RecordingError(f"{where}: it says it is frame {message.get('index')!r}")
+    if not (_is(message.get("index"), int) and message["index"] == index):
+        raise RecordingError(f"{where}: it says it is frame {_short(message.get('index'))}")
     _fields(message, {"predict": bool, "round_trip_ms": float}, where)
-    observations = _observations(message.get("observations"), specs, where)
+    _optional(message, {"denoising_steps": int, "inference_ms": float}, where, nil=True)
+    observations = _observations(message.get("observations"), layout.specs, where)
     chunk = message.get("chunk")
     if message["predict"] != (chunk is not None):
         raise RecordingError(
             f"{where}: predict is {message['predict']} but the frame "
             f"{'has no' if message['predict'] else 'has a'} chunk"
         )
-    if chunk is not None:
-        chunk = _matrix(chunk, f"{where}: chunk")
-    executed = _matrix(message.get("executed"), f"{where}: executed")
+    dim, length = layout.action_dim, layout.chunk_length
+    if chunk is not None and not _matrix(chunk, length, length, dim, "float32"):
+        raise RecordingError(
+            f"{where}: chunk is {_describe(chunk)}, ({length}, {dim}) float32 expected"
+        )
+    # At most a chunk's actions run before the next frame is sent (docs/recordings.md).
+    executed = message.get("executed")
+    if not _matrix(executed, 0, length, dim, "float64"):
+        raise RecordingError(
+            f"{where}: executed is {_describe(executed)}, (n <= {length}, {dim}) float64 expected"
+        )
     inference = message.get("inference_ms")
-    if inference is not None and not _is(inference, float):
-        raise RecordingError(f"{where}: inference_ms is {inference!r}, a number expected")
     return Frame(
         index=index,
         predict=message["predict"],
@@ -397,17 +551,23 @@ def _frame(message: Any, index: int, specs: dict[str, tuple[str, tuple[int, ...]
     )
 
 
-def _matrix(value: Any, where: str) -> np.ndarray:
-    if not isinstance(value, np.ndarray) or value.ndim != 2 or value.dtype.kind != "f":
-        shape = getattr(value, "shape", "")
-        raise RecordingError(
-            f"{where} is {type(value).__name__} {shape}, a 2-d float array expected"
-        )
-    return value
+def _matrix(value: Any, low: int, high: int, columns: int, dtype: str) -> bool:
+    """Whether ``value`` is a (low..high, columns) array of ``dtype``."""
+    return (
+        isinstance(value, np.ndarray)
+        and value.dtype.name == dtype
+        and value.ndim == 2
+        and low <= value.shape[0] <= high
+        and value.shape[1] == columns
+    )
 
 
-def _footer(message: dict[str, Any], frames: int) -> dict[str, Any]:
+def _footer(message: dict[str, Any], frames: int, executed: int) -> dict[str, Any]:
     _fields(message, {"success": bool, "length": int, "frames": int}, "footer")
     if message["frames"] != frames:
         raise RecordingError(f"the footer counts {message['frames']} frames, the file has {frames}")
+    if message["length"] != executed:
+        raise RecordingError(
+            f"the footer says {message['length']} steps were executed, the frames hold {executed}"
+        )
     return message

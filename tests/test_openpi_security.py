@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import grpc
+import msgpack
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
@@ -265,4 +266,40 @@ def test_half_sent_handshakes_do_not_exhaust_descriptors(tiny_model: Path) -> No
             s.close()
         proc.kill()
         out = proc.communicate(timeout=30)[0]
-    assert "Too many open files" not in out
+    # A burst of connects larger than the accept backlog may touch the limit for a moment
+    # (asyncio then pauses accepting for a second, once); without the cap it never ends.
+    assert out.count("out of system resource") <= 1, out[-2000:]
+
+
+# --------------------------------------------------------------------------- message bounds
+
+
+def refusal(ws: Any, raw: bytes) -> str:
+    ws.send(raw)
+    text = ws.recv(timeout=30)
+    assert isinstance(text, str), "expected the refusal as a text frame"
+    return text
+
+
+@pytest.mark.parametrize(
+    ("raw", "expected"),
+    [
+        (
+            msgpack.packb(
+                {"eef_pos": {b"__ndarray__": True, b"data": b"", b"dtype": "f4,(", b"shape": [0]}}
+            ),
+            "INVALID_ARGUMENT: ",
+        ),
+        (msgpack.packb([{}] * (1 << 20)), "RESOURCE_EXHAUSTED: "),
+    ],
+    ids=["dtype-string-numpy-would-evaluate", "a-million-empty-maps"],
+)
+def test_messages_numpy_or_msgpack_would_work_hard_on_are_refused_first(
+    door: PolicyServer, raw: bytes, expected: str
+) -> None:
+    with connect(url(door), open_timeout=5, max_size=None) as ws:
+        msgpack_arrays.unpackb(ws.recv(timeout=10))
+        assert refusal(ws, raw).startswith(expected)
+    with connect(url(door), open_timeout=5) as ws:  # the door serves on
+        msgpack_arrays.unpackb(ws.recv(timeout=10))
+        infer(ws)

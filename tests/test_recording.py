@@ -330,7 +330,7 @@ def _edit(path: Path, index: int, fields: dict[str, Any]) -> list[Any]:
         (0, {"kind": "frame"}, "the first message is not a recording header"),
         (2, {"index": 5}, "frame 1: it says it is frame 5"),
         (2, {"chunk": None}, "frame 1: predict is True but the frame has no chunk"),
-        (2, {"executed": np.zeros(3)}, "frame 1: executed is ndarray (3,), a 2-d float"),
+        (2, {"executed": np.zeros(3)}, "frame 1: executed is float64 (3,), (n <= 10, 7) float64"),
         (2, {"observations": [1, 2]}, "frame 1: observations is list, a map expected"),
         (2, {"observations": {}}, "frame 1: observations [], the model declares ['cube_pos',"),
         (0, {"task": None}, "header: field 'task' is missing"),

@@ -14,6 +14,7 @@ steps executed after it, at the model's control rate: the video runs in the epis
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -160,19 +161,31 @@ def video(rec: Recording, out: Path, fps: float | None) -> tuple[int, tuple[int,
         raise ValueError(
             "--video needs imageio and imageio-ffmpeg: pip install 'xil-server[video]'"
         ) from None
+    if fps is not None and not fps > 0:
+        raise ValueError(f"--fps {fps:g}: a rate above 0 expected")
     rate = fps or float(rec.header["model"].get("control_rate_hz") or 20.0)
     out.parent.mkdir(parents=True, exist_ok=True)
+    # Written under another name and renamed when complete: a video that fails midway leaves
+    # no file that looks finished (nor overwrites one). The suffix tells ffmpeg the container.
+    partial = out.with_name(f".{out.stem}.partial{out.suffix}")
     count = 0
     shape: tuple[int, ...] = ()
-    # macro_block_size 1: imageio would otherwise resize to multiples of 16; tile pads to even.
-    writer: Any = imageio.get_writer(out, format="FFMPEG", fps=rate, macro_block_size=1)
-    with writer:
-        for frame in rec.frames:
-            image = tile([frame.observations[k] for k in keys])
-            for _ in range(max(1, len(frame.executed))):  # held for its control steps
-                writer.append_data(image)
-                count += 1
-            shape = image.shape
+    try:
+        # macro_block_size 1: imageio would otherwise resize to multiples of 16; tile pads.
+        writer: Any = imageio.get_writer(partial, format="FFMPEG", fps=rate, macro_block_size=1)
+        # closing, not ``with writer``: imageio's writer closes only when nothing was raised,
+        # and an ffmpeg left running would finish the file after it was removed.
+        with contextlib.closing(writer):
+            for frame in rec.frames:
+                image = tile([frame.observations[k] for k in keys])
+                # Held for its control steps: at most a chunk's (recording.read checks).
+                for _ in range(max(1, len(frame.executed))):
+                    writer.append_data(image)
+                    count += 1
+                shape = image.shape
+        partial.replace(out)
+    finally:
+        partial.unlink(missing_ok=True)
     return count, shape
 
 

@@ -219,6 +219,12 @@ class _Connection:
         self.spec = handle.engine.spec
         self.names = tuple(o.name for o in self.spec.observations)
         self.history = Session(handle.engine.config.obs_history, handle.name)
+        # What a message may declare before msgpack builds anything: this model's keys (by
+        # either name) and the request keys, within the request byte limit.
+        self.limits = msgpack_arrays.Limits.for_message(
+            max_keys=len(self.names) + len(key_map) + len(OPENPI_REQUEST_KEYS),
+            max_bytes=servicer.request_limit,
+        )
 
     def _is_frame(self, observations: dict[str, np.ndarray]) -> bool:
         """With a history T > 1: whether every observation is one frame (else: windows)."""
@@ -246,7 +252,9 @@ class _Connection:
             if isinstance(raw, str):
                 raise invalid("text frame: send observations as binary msgpack frames")
             try:
-                message = msgpack_arrays.unpackb(raw, self.servicer.config.max_tensor_elements)
+                message = msgpack_arrays.unpackb(
+                    raw, self.servicer.config.max_tensor_elements, limits=self.limits
+                )
             except TensorTooLarge as err:
                 raise RequestError(grpc.StatusCode.RESOURCE_EXHAUSTED, str(err)) from None
             except TensorError as err:
@@ -396,6 +404,9 @@ class OpenpiDoor:
             origins=[None, *map(Origin, self.config.origins)],
             ssl=self.tls,
             create_connection=self.handshakes.connection_type(),
+            # asyncio accepts up to a backlog of connections in one go before any of them
+            # runs: no more than may be in their handshake, so a burst stays near the cap.
+            backlog=self.config.max_handshakes,
             logger=log,
         )
 
