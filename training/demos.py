@@ -1,6 +1,6 @@
 """Record scripted demonstrations to HDF5 in the robomimic / LIBERO schema.
 
-Layout written (only successful episodes are kept)::
+Layout written (only successful episodes are kept; each demo by ``xil.demos_hdf5.write_demo``)::
 
     data                      attrs: total, env_args (JSON), task, expert, attempted, kept,
                               cameras (JSON list), image_size (JSON {camera: [H, W]}),
@@ -25,11 +25,9 @@ Layout written (only successful episodes are kept)::
 from __future__ import annotations
 
 import json
-import os
 import time
 import warnings
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +39,8 @@ from clients.sim.env import EnvOptions, env_metadata, is_success, make_env, rese
 from clients.sim.experts.base import ScriptedExpert as Expert
 from clients.sim.experts.perturb import Perturbation, Perturber
 from clients.sim.tasks import EVAL_SEED_START, TASKS, task_spec
+from xil.demos_hdf5 import Episode, atomic_path, is_low_dim, write_demo
+from xil.demos_hdf5 import problem_info as problem_info  # re-exported: training.merge uses it
 
 # Steps recorded after success is first reached, so final frames show the lifted cube.
 POST_SUCCESS_STEPS = 5
@@ -55,22 +55,6 @@ class DemoSummary:
     total_steps: int
     seeds_kept: list[int] = field(default_factory=list)
     seconds: float = 0.0
-
-
-@dataclass
-class Episode:
-    seed: int
-    obs: dict[str, list[np.ndarray]]
-    actions: list[np.ndarray]
-    rewards: list[float]
-    states: list[np.ndarray]
-    success: bool = False
-    executed: list[np.ndarray] | None = None  # with a perturbation: the actions executed
-
-
-def is_low_dim(value: np.ndarray) -> bool:
-    """Images are (H, W, C); everything else (including 0-d scalars) is low-dim."""
-    return np.asarray(value).ndim <= 1
 
 
 def run_episode(
@@ -112,66 +96,6 @@ def run_episode(
             break
     ep.success = first_success is not None
     return ep
-
-
-def write_demo(data: h5py.Group, index: int, ep: Episode, compression: str | None = "gzip") -> int:
-    """Write one episode as ``data/demo_<index>``; returns its number of samples.
-
-    Images, depth and point clouds (2-d or more per frame) are chunked one frame per chunk and
-    compressed (``compression``: "gzip", portable to any HDF5 reader; "lzf", faster, h5py only;
-    None)."""
-    n = len(ep.actions)
-    grp = data.create_group(f"demo_{index}")
-    obs_grp = grp.create_group("obs")
-    for key, rows in ep.obs.items():
-        arr = np.stack(rows)
-        if arr.ndim >= 3 and compression is not None:
-            obs_grp.create_dataset(
-                key,
-                data=arr,
-                chunks=(1, *arr.shape[1:]),
-                compression=compression,
-                compression_opts=4 if compression == "gzip" else None,
-                shuffle=arr.dtype.kind == "f",  # byte shuffling helps floats compress
-            )
-        else:
-            obs_grp.create_dataset(key, data=arr)
-    grp.create_dataset("actions", data=np.stack(ep.actions).astype(np.float32))
-    if ep.executed is not None:
-        grp.create_dataset("executed_actions", data=np.stack(ep.executed).astype(np.float32))
-    grp.create_dataset("rewards", data=np.asarray(ep.rewards, dtype=np.float64))
-    dones = np.zeros(n, dtype=np.int64)
-    dones[-1] = 1
-    grp.create_dataset("dones", data=dones)
-    grp.create_dataset("states", data=np.stack(ep.states))
-    grp.attrs["num_samples"] = n
-    grp.attrs["seed"] = ep.seed
-    return n
-
-
-@contextmanager
-def atomic_path(out: Path) -> Iterator[Path]:
-    """Yield a temporary path next to ``out``; rename it onto ``out`` only on success."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    try:
-        yield tmp
-        os.replace(tmp, out)  # atomic on POSIX: readers see the old file or the new one
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def problem_info(suite: str, tasks: list[dict[str, Any]]) -> str:
-    """LIBERO's ``problem_info`` JSON: one task's name and instruction, or, for a file of
-    several tasks, the suite and no instruction (each demo carries its own)."""
-    single = tasks[0] if len(tasks) == 1 else None
-    return json.dumps(
-        {
-            "problem_name": single["name"] if single else suite,
-            "domain_name": suite,
-            "language_instruction": single["language_instruction"] if single else "",
-        }
-    )
 
 
 def write_observation_attrs(data: h5py.Group, options: EnvOptions) -> None:

@@ -79,7 +79,7 @@ def _tasks(text: str) -> list[str]:
 
 def _measure(args: argparse.Namespace, command: str, perturb: Perturbation | None) -> int:
     from training.demos import measure_expert
-    from xil_cli.record import git_commit
+    from xil.provenance import git_commit
 
     commit = git_commit() or "unknown"
     out = Path(args.out)

@@ -291,7 +291,7 @@ def settings_text(cfg: StudyConfig) -> str:
 
 
 def write_results(cfg: StudyConfig, stats: list[dict[str, Any]], model: dict[str, Any]) -> None:
-    from xil_cli.record import git_commit
+    from xil.provenance import git_commit
 
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     pngs = plot(stats, cfg)

@@ -11,31 +11,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import subprocess
 import tempfile
 from pathlib import Path
 from typing import Any
 
+from xil.provenance import git_commit as git_commit  # re-exported: moved to xil.provenance
 from xil_server.checkpoint import CONFIG_FILE, CheckpointError, CheckpointMeta, load_meta
-
-
-def git_commit() -> str | None:
-    """The repository's HEAD commit (with ``-dirty`` for uncommitted changes), None outside
-    a git checkout. Changes under ``results/`` do not count: they are what the commands
-    write, not code that changes what is measured (one benchmark's file written before the
-    next benchmark runs would otherwise mark the second dirty)."""
-    root = Path(__file__).resolve().parents[1]
-    try:
-        head = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
-        ).stdout.strip()
-        status = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!results"],
-            cwd=root, capture_output=True, text=True, check=True,
-        ).stdout  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return head + ("-dirty" if status.strip() else "")
 
 
 def evaluation_record(report: dict[str, Any], report_path: str) -> dict[str, Any]:

@@ -129,7 +129,7 @@ def plot(cfg: StepsConfig, cells: list[dict[str, Any]]) -> list[Path]:
 
 
 def write_results(cfg: StepsConfig, cells: list[dict[str, Any]]) -> None:
-    from xil_cli.record import git_commit
+    from xil.provenance import git_commit
 
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     pngs = plot(cfg, cells)

@@ -14,7 +14,7 @@ zero actions let the objects settle, and the suite's expert
 (``clients.libero.expert.expert_for``) runs until LIBERO's success check holds. Only
 successful episodes are kept.
 
-Layout written (``training.demos.write_demo`` per demo, plus LIBERO's attributes)::
+Layout written (``xil.demos_hdf5.write_demo`` per demo, plus LIBERO's attributes)::
 
     data                      attrs: problem_info (JSON: problem_name, domain_name,
                               language_instruction; "" when the file holds several tasks),
@@ -51,7 +51,7 @@ from clients.libero.evaluate import LiberoSim, Observations, SuiteConfig, _TaskE
 from clients.libero.expert import SETUPS, PickPlaceExpert, expert_for, rollout, soft_reset
 from clients.sim.experts.perturb import Perturbation
 from clients.sim.runner import Episode as RunEpisode
-from training.demos import Episode, atomic_path, is_low_dim, problem_info, write_demo
+from xil.demos_hdf5 import Episode, atomic_path, is_low_dim, problem_info, write_demo
 
 IMAGE_SIZE = 128  # LIBERO's datasets record both cameras at 128 x 128
 # Two states are the same init state when every qpos / qvel entry (the flattened state minus

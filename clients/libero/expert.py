@@ -621,7 +621,7 @@ def measure_task(
     ``run=False``: only those already measured."""
     from clients.libero.evaluate import LiberoSim, Observations, SuiteConfig
     from clients.libero.suite import HORIZONS
-    from xil_cli.record import git_commit
+    from xil.provenance import git_commit
 
     cfg = SuiteConfig(suite=suite, tasks=str(index), init_states=init_states)
     (task,) = cfg.task_list()
