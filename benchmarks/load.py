@@ -7,12 +7,17 @@ observations through ``StreamActions`` for ``--seconds``, resetting every ``--ep
 frames. Reports errors, chunks per second (over the time the sessions really ran), latency
 percentiles and the server's resident memory.
 
-``--hostile`` runs the sessions three times: quiet, then two passes beside hostile clients
-(stalled calls that never send their message, streams aborted after a garbage first message,
-undecodable unary calls, sessions cancelled mid-episode), then rounds of near-limit requests.
-It reports good-client errors, p50 / p99 for both modes, `xil_active_sessions` before and
-after, RSS after pass 1 and pass 2, RSS growth per near-limit round, and how long SIGTERM took
-to exit. All traffic is on loopback and the run stops by itself.
+``--hostile`` serves all three doors (xil.v1, openpi's websocket, the Open Inference
+Protocol) with a token, and runs the sessions three times: quiet, then two passes beside
+hostile clients (stalled calls that never send their message, streams aborted after a garbage
+first message, undecodable unary calls, sessions cancelled mid-episode, near-limit messages,
+and the attacks of :mod:`benchmarks.hostile`: reflection and probe floods, door attacks,
+million-key requests, sessions beyond the limit), with good openpi and OIP clients and a
+health prober beside the xil.v1 sessions; then rounds of near-limit requests. It reports
+good-client errors of every door, the slowest health check, p50 / p99 for both modes,
+`xil_active_sessions` before and after, RSS after pass 1 and pass 2, RSS growth per
+near-limit round, and how long SIGTERM took to exit. All traffic is on loopback and the run
+stops by itself.
 
     python -m benchmarks.load [--clients 32] [--seconds 60] [--processes 4] [--batching step]
         (results/benchmarks/load_quiet.json: errors, p99_over_p50_ratio)
@@ -28,14 +33,19 @@ import multiprocessing as mp
 import queue
 import signal
 import socket
+import tempfile
 import threading
 import time
 import urllib.request
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import grpc
+import numpy as np
 
+from benchmarks import hostile
 from benchmarks.common import percentiles, rss_mb, start_server, stop_server, write_result
 from clients.client import PolicyClient
 from xil import tensors
@@ -46,6 +56,10 @@ from xil_server.serving.server import default_model_dir
 PREDICT = "/xil.v1.PolicyService/Predict"
 STREAM = "/xil.v1.PolicyService/StreamActions"
 NEAR_LIMIT_BYTES = 16 << 20  # the hostile server's message limit (near-limit requests)
+
+
+TOKEN = "load-benchmark-token"
+MODEL_NAME = "policy"
 
 
 def client_process(
@@ -61,7 +75,7 @@ def client_process(
 
     def run(i: int) -> None:
         local: list[float] = []
-        with PolicyClient(target, timeout_s=60) as client:
+        with PolicyClient(target, timeout_s=60, token=TOKEN) as client:
             session = client.session(seed=i)
             step = 0
             first = time.time()
@@ -130,8 +144,34 @@ def good_clients(args: argparse.Namespace, target: str, seconds: float) -> dict[
 # --------------------------------------------------------------------------- hostile clients
 
 
-def hostile_round(target: str, frame: pb.StreamRequest) -> None:
+@dataclass(frozen=True)
+class Hostile:
+    """Where the hostile server listens and what its good clients send."""
+
+    target: str
+    url: str  # the openpi door
+    token: str
+    metrics_port: int
+    max_sessions: int
+    good_sessions: int
+    frame: pb.StreamRequest
+    observation: dict[str, np.ndarray]  # the frame's, for the other doors' clients
+
+    @property
+    def door_port(self) -> int:
+        return int(self.url.rsplit(":", 1)[1])
+
+
+def hostile_round(server: Hostile) -> None:
     """One of each kind of hostile traffic, each bounded in time."""
+    target, frame = server.target, server.frame
+    active = scrape(server.metrics_port, "xil_active_sessions")
+    # Sessions beyond the limit, only once the good ones are open (they would be refused
+    # too otherwise: a limit is a limit), and never in their place.
+    beyond = server.max_sessions - int(active) + 8 if active >= server.good_sessions else 0
+    hostile.grpc_attacks(target, server.token, beyond)
+    hostile.door_attacks(server.door_port, server.url, server.token)
+    near_limit_round(target, count=1)
     channel = grpc.insecure_channel(target)
     try:
         # Stalled unary calls: headers, then nothing (cancelled after a while).
@@ -162,15 +202,26 @@ def hostile_round(target: str, frame: pb.StreamRequest) -> None:
         channel.close()
 
 
-def hostile_clients(target: str, frame: pb.StreamRequest, seconds: float) -> threading.Thread:
-    def run() -> None:
-        stop_at = time.monotonic() + 5.0 + seconds  # as long as the good clients
-        while time.monotonic() < stop_at:
-            hostile_round(target, frame)
+def beside(server: Hostile, seconds: float, attack: bool) -> Callable[[], dict[str, Any]]:
+    """Start the hostile rounds (if ``attack``), the other doors' good clients and the health
+    prober for as long as the good sessions run; returns what stops them and sums them up."""
+    stop_at = time.monotonic() + 5.0 + seconds  # as long as the good clients
+    obs = server.observation
+    tallies = {name: hostile.Tally() for name in ("openpi", "oip", "health")}
+    threads = [
+        hostile.until(stop_at, hostile.openpi_client(server.url, server.token, obs, tallies["openpi"]), 0.02),
+        hostile.until(stop_at, hostile.oip_client(server.target, server.token, MODEL_NAME, obs, tallies["oip"]), 0.02),
+        hostile.until(stop_at, lambda: tallies["health"].time(lambda: hostile.health_check(server.target)), 0.1),
+    ]  # fmt: skip
+    if attack:
+        threads.append(hostile.until(stop_at, lambda: hostile_round(server)))
 
-    thread = threading.Thread(target=run, daemon=True)
-    thread.start()
-    return thread
+    def finish() -> dict[str, Any]:
+        for thread in threads:
+            thread.join()
+        return {name: tally.summary() for name, tally in tallies.items()}
+
+    return finish
 
 
 def near_limit_round(target: str, count: int = 4) -> None:
@@ -194,6 +245,14 @@ def scrape(port: int, name: str) -> float:
     raise KeyError(name)
 
 
+def threads_of(pid: int) -> int:
+    """The server's thread count (Linux /proc): RPC threads stay once started."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("Threads:"):
+            return int(line.split()[1])
+    raise RuntimeError(f"no thread count for pid {pid}")
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -201,11 +260,16 @@ def free_port() -> int:
 
 
 def hostile_mode(args: argparse.Namespace) -> dict[str, Any]:
-    metrics_port = free_port()
+    metrics_port, door_port = free_port(), free_port()
+    token_file = Path(tempfile.mkdtemp(prefix="xil-load-")) / "tokens"
+    token_file.write_text(TOKEN + "\n")
+    max_sessions = args.clients + 8
     proc, target = start_server(
-        ["--model", str(args.model), "--threads", str(args.threads),
+        ["--model", str(args.model), "--threads", str(args.threads), "--set", f"model_name={MODEL_NAME}",
          "--max-message-bytes", str(NEAR_LIMIT_BYTES), "--metrics-port", str(metrics_port),
-         "--drain-s", "5", "--set", "first_message_s=2"]
+         "--token-file", str(token_file), "--openpi-port", str(door_port),
+         "--drain-s", "5", "--set", "first_message_s=2",
+         "--set", f"sessions.max_sessions={max_sessions}"]
     )  # fmt: skip
     engine = load_engine(Path(args.model), threads=1)
     frame_obs = {
@@ -214,18 +278,28 @@ def hostile_mode(args: argparse.Namespace) -> dict[str, Any]:
     frame = pb.StreamRequest(
         frame=pb.Frame(observations=tensors.encode_map(frame_obs), predict=True)
     )
+    server = Hostile(
+        target,
+        f"ws://127.0.0.1:{door_port}",
+        TOKEN,
+        metrics_port,
+        max_sessions,
+        args.clients,
+        frame,
+        frame_obs,
+    )
     result: dict[str, Any] = {}
     try:
         time.sleep(1.0)
         sessions_baseline = scrape(metrics_port, "xil_active_sessions")
         result["rss_start_mb"] = round(rss_mb(proc.pid), 1)
-        result["quiet"] = good_clients(args, target, args.seconds)
-        for name in ("hostile_pass1", "hostile_pass2"):
-            hostile = hostile_clients(target, frame, args.seconds)
+        for name in ("quiet", "hostile_pass1", "hostile_pass2"):
+            finish = beside(server, args.seconds, attack=name != "quiet")
             result[name] = good_clients(args, target, args.seconds)
-            hostile.join()
+            result[name]["doors"] = finish()
             time.sleep(2.5)  # the first-message bound lets every stalled call go
             result[name]["rss_after_mb"] = round(rss_mb(proc.pid), 1)
+            result[name]["server_threads_after"] = threads_of(proc.pid)
         rounds = []
         for _ in range(args.rounds):
             near_limit_round(target)
@@ -249,9 +323,12 @@ def hostile_mode(args: argparse.Namespace) -> dict[str, Any]:
     quiet, loud = result["quiet"], result["hostile_pass2"]
     result["p99_over_p50_quiet_ratio"] = round(quiet["latency_p99_ms"] / quiet["latency_p50_ms"], 2)
     result["p99_over_p50_hostile_ratio"] = round(loud["latency_p99_ms"] / loud["latency_p50_ms"], 2)
+    passes = [result[m] for m in ("quiet", "hostile_pass1", "hostile_pass2")]
     result["good_client_errors"] = sum(
-        result[m]["errors"] for m in ("quiet", "hostile_pass1", "hostile_pass2")
+        p["errors"] + p["doors"]["openpi"]["errors"] + p["doors"]["oip"]["errors"] for p in passes
     )
+    result["health_errors"] = sum(p["doors"]["health"]["errors"] for p in passes)
+    result["health_max_ms"] = max(p["doors"]["health"]["latency_max_ms"] for p in passes)
     return result
 
 

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from xil_server.checkpoint import CONFIG_FILE, CheckpointError
-from xil_server.memory import M_ARENA_MAX, M_MMAP_THRESHOLD, mallopt
+from xil_server.memory import M_ARENA_MAX, M_MMAP_THRESHOLD, malloc_trim, mallopt
 from xil_server.runtime.engine import PolicyEngine, load_engine
 from xil_server.serving import runtimes
 from xil_server.serving.config import ServerConfig
@@ -53,6 +53,7 @@ def load_models(config: ServerConfig) -> dict[str, PolicyEngine]:
 # the two-camera model). Near-limit requests (16 MiB in benchmarks.load --hostile, 64 MiB by
 # default) are mapped and returned.
 LARGE_BUFFER_BYTES = 8 << 20
+TRIM_EVERY_S = 5.0
 
 
 def return_large_buffers() -> bool:
@@ -122,8 +123,11 @@ def serve(config: ServerConfig, ready_file: Path | None = None) -> None:
     # Wait in short slices: the kernel may deliver SIGTERM to any thread (gRPC's and ours
     # included), and Python runs its handler only when the main thread wakes up; a wait
     # without a timeout could sleep through the signal.
+    next_trim = time.monotonic() + TRIM_EVERY_S
     while not stop.wait(0.2):
-        pass
+        if time.monotonic() >= next_trim:
+            malloc_trim()
+            next_trim = time.monotonic() + TRIM_EVERY_S
     print(f"xil serve: draining (up to {config.drain_s:g} s for in-flight requests)", flush=True)
     finished = server.drain()
     left = "" if finished else " (grace period over: open work was cancelled)"
