@@ -13,7 +13,8 @@ names, client i with denoising steps ``STEPS[i % len(STEPS)]`` (``--steps``, def
 (``--windows`` of ``--window-s`` each), and between two windows the clients drain (no request
 in flight) before the next one starts, so every window starts clean and a slow spell of the
 machine hits every mode alike. Reports throughput, p50 and p99 per mode and per step count
-over its windows, and the ratios. Prints a table and, last, one JSON line (also written to
+over its windows, and the ratios (step over request mode's p99: over all requests, and per
+step count). Prints a table and, last, one JSON line (also written to
 results/benchmarks/batching.json; with other ``--steps``, e.g. 4, to
 results/benchmarks/batching_steps_4.json).
 
@@ -150,6 +151,19 @@ def summary(
     return out
 
 
+def per_steps_p99_ratios(r: dict[str, dict[str, float]], steps: list[int]) -> dict[str, float]:
+    """Step over request mode's p99 for each step count. Over all requests, step mode's p99
+    is its longest requests' (a request takes its steps x the flight's step time, and the
+    short ones, answered sooner, come back more often), request mode's about one round of
+    batches for every step count: these say where each mode's tail is."""
+    out = {}
+    for n in sorted(set(steps)):
+        key = f"steps{n}_p99"
+        if key in r["step"] and key in r["request"]:
+            out[f"steps{n}_p99_step_over_request_ratio"] = r["step"][key] / r["request"][key]
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--model", type=Path, default=default_model_dir())
@@ -180,6 +194,7 @@ def main() -> None:
         "p50_step_over_request_ratio": r["step"]["p50"] / r["request"]["p50"],
         "p99_step_over_request_ratio": r["step"]["p99"] / r["request"]["p99"],
         **{f"{mode}_p99_over_p50_ratio": r[mode]["p99"] / r[mode]["p50"] for mode in MODES},
+        **per_steps_p99_ratios(r, steps),
     }  # fmt: skip
     for key, value in ratios.items():
         print(f"  {key} {value:.3f}")

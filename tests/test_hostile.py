@@ -122,11 +122,14 @@ def test_stalled_calls_hold_no_slot_and_are_dropped(
         assert health_ok(hostile.target)
         reply = stub.Predict(good_request(), timeout=10, metadata=AUTH)
         assert tensors.decode(reply.chunk.actions).shape == (4, 7)
-        # Dropped within the bound (authenticated) or refused at once (no token).
+        # Dropped within the bound, with a status naming it (authenticated), or refused at
+        # once (no token).
         start = time.monotonic()
         codes = {s.outcome() for s in stalled}
         assert time.monotonic() - start < FIRST_MESSAGE_S + 5
-        expected = grpc.StatusCode.CANCELLED if metadata else grpc.StatusCode.UNAUTHENTICATED
+        expected = (
+            grpc.StatusCode.DEADLINE_EXCEEDED if metadata else grpc.StatusCode.UNAUTHENTICATED
+        )
         assert codes == {expected}
     finally:
         for s in stalled:
@@ -145,7 +148,11 @@ def test_stalled_health_checks_are_bounded_too(
         reply = stub.Predict(good_request(), timeout=10, metadata=AUTH)
         assert tensors.decode(reply.chunk.actions).shape == (4, 7)
         codes = {s.outcome() for s in stalled}
-        assert codes <= {grpc.StatusCode.CANCELLED, grpc.StatusCode.RESOURCE_EXHAUSTED}, codes
+        # Dropped at the bound, or pushed out of the waiting room by a newer probe.
+        assert codes <= {
+            grpc.StatusCode.DEADLINE_EXCEEDED,
+            grpc.StatusCode.RESOURCE_EXHAUSTED,
+        }, codes
         wait_for(lambda: health_ok(hostile.target))
     finally:
         for s in stalled:
@@ -181,9 +188,8 @@ def test_second_server_on_a_used_port_fails(hostile: PolicyServer, tiny_model: P
 
 def garbage_streams(target: str, count: int, cancel: bool, wave: int | None = None) -> list[Any]:
     """Streams whose first message is not a StreamRequest; closed (or cancelled) after it.
-    ``wave``: open at most that many at once (each holds a session until its end is read,
-    so more than the server's session cap at once is refused, rightly, with
-    RESOURCE_EXHAUSTED); None opens all ``count`` at once."""
+    Each is refused with INVALID_ARGUMENT before a session opens. ``wave``: open at most that
+    many at once; None opens all ``count`` at once."""
     channel = grpc.insecure_channel(target)
     calls: list[Any] = []
     wave = wave or count
@@ -200,8 +206,9 @@ def garbage_streams(target: str, count: int, cancel: bool, wave: int | None = No
                 time.sleep(0.005)
                 call.cancel()
             else:
-                replies = [pb.StreamResponse.FromString(r) for r in call]  # then the end
-                assert [r.WhichOneof("result") for r in replies] == ["error"]
+                with pytest.raises(grpc.RpcError) as info:
+                    list(call)
+                assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
         calls += batch
     return calls
 
@@ -227,16 +234,16 @@ def test_garbage_frame_is_an_in_stream_error(hostile: PolicyServer) -> None:
         frame=pb.Frame(observations=tensors.encode_map(observation(SPEC)), predict=True)
     )
     messages = [
-        b"\xff\xff\xff",
         pb.StreamRequest(reset=pb.Reset()).SerializeToString(),
+        b"\xff\xff\xff",
         b"\x0a\xff",
         frame.SerializeToString(),
     ]
     replies = [pb.StreamResponse.FromString(r) for r in channel.stream_stream(STREAM)(iter(messages), metadata=AUTH, timeout=10)]  # fmt: skip
     kinds = [r.WhichOneof("result") for r in replies]
-    assert kinds == ["error", "ack", "error", "chunk"]
-    assert replies[0].error.code == grpc.StatusCode.INVALID_ARGUMENT.value[0]
-    assert "not a valid xil.v1.StreamRequest" in replies[0].error.message
+    assert kinds == ["ack", "error", "error", "chunk"]
+    assert replies[1].error.code == grpc.StatusCode.INVALID_ARGUMENT.value[0]
+    assert "not a valid xil.v1.StreamRequest" in replies[1].error.message
 
 
 def test_no_call_state_is_retained(hostile: PolicyServer) -> None:
@@ -398,8 +405,10 @@ def test_a_million_map_entries_are_refused_before_parsing(hostile: PolicyServer)
     channel = grpc.insecure_channel(hostile.target)
     with pytest.raises(grpc.RpcError) as info:
         channel.unary_unary(PREDICT)(raw, timeout=30, metadata=AUTH)
+    # grpc-core refuses it before buffering it: the receive limit is the largest request
+    # any served model takes, and its message names both sizes.
     assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
-    assert f"{len(raw)} bytes is larger than any served model takes" in info.value.details()
+    assert f"({len(raw)} vs. {hostile.receive_limit})" in info.value.details()
 
 
 # --------------------------------------------------------------------------- 11. frame model
@@ -439,10 +448,6 @@ def running(server: PolicyServer) -> bool:
     return server.models["slow"].batcher.busy()
 
 
-def batches_run(server: PolicyServer) -> float:
-    return float(server.metrics.batch_size.labels("slow")._sum.get())  # type: ignore[attr-defined]
-
-
 def test_queue_is_bounded_and_cancelled_work_is_not_run(slow_engine: PolicyEngine) -> None:
     server = slow_server(slow_engine, max_queue=2)
     try:
@@ -463,7 +468,9 @@ def test_queue_is_bounded_and_cancelled_work_is_not_run(slow_engine: PolicyEngin
         slow.result()
         queued[1].result()
         wait_for(lambda: len(server.models["slow"].batcher) == 0)
-        assert batches_run(server) == 3  # warm-up, the slow request, the one not cancelled
+        labels = {"model": "slow", "phase": "queue"}  # observed once for each job that runs
+        runs = server.metrics.registry.get_sample_value("xil_request_phase_seconds_count", labels)
+        assert runs == 3  # warm-up, the slow request, the one not cancelled
     finally:
         server.stop()
 
@@ -529,50 +536,6 @@ def test_a_crashed_worker_restarts_and_health_says_so(tiny_model: Path) -> None:
         wait_for(lambda: stub.Check(check, timeout=5).status == serving)  # restarted
     finally:
         batcher._live = real_live  # type: ignore[method-assign]
-        server.stop()
-
-
-BAD_HINGE = 1234.5  # a row the injected fault refuses
-
-
-@pytest.mark.parametrize("mode", MODES)
-def test_one_bad_row_fails_alone(tiny_model: Path, mode: str) -> None:
-    engine = load_engine(tiny_model)
-    real = engine.encode  # what both modes run on a batch's rows (request: inside predict)
-    sizes: list[int] = []
-
-    def picky(obs: Any, *args: Any, **kwargs: Any) -> Any:  # fails any batch holding the row
-        sizes.append(len(obs["hinge"]))
-        if (obs["hinge"] == BAD_HINGE).any():
-            raise ValueError("injected: this row cannot be run")
-        return real(obs, *args, **kwargs)
-
-    batching = {"max_batch_size": 8, "max_wait_ms": 300, "mode": mode}
-    server = PolicyServer({"tiny": engine}, ServerConfig(port=0, batching=batching)).start()
-    try:
-        engine.encode = picky  # type: ignore[method-assign]
-        bad = observation(SPEC, (2,))
-        bad["hinge"] = np.full(2, BAD_HINGE, np.float32)
-        results: dict[int, Any] = {}
-        with PolicyClient(server.target, timeout_s=30) as client:
-
-            def call(i: int) -> None:
-                try:
-                    results[i] = client.predict(bad if i == 0 else observation(SPEC, (2,)), seed=i)
-                except PolicyError as err:
-                    results[i] = err
-
-            threads = [threading.Thread(target=call, args=(i,)) for i in range(4)]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
-        assert isinstance(results[0], PolicyError) and results[0].code == grpc.StatusCode.INTERNAL
-        assert "injected" in results[0].message
-        assert all(not isinstance(results[i], PolicyError) for i in (1, 2, 3)), results
-        assert max(sizes) > 1  # the bad row was batched with good ones
-    finally:
-        engine.encode = real  # type: ignore[method-assign]
         server.stop()
 
 

@@ -402,7 +402,7 @@ def test_requests_share_the_metrics_and_batcher(tiny_door: PolicyServer) -> None
         return registry.get_sample_value(name, labels) or 0.0
 
     ok, bad = {"method": "openpi", "code": "OK"}, {"method": "openpi", "code": "OUT_OF_RANGE"}
-    batches = ("xil_batch_size_count", {"model": "tiny"})
+    batches = ("xil_request_phase_seconds_count", {"model": "tiny", "phase": "queue"})
     before = (sample("xil_responses_total", ok), sample("xil_responses_total", bad))
     batched = sample(*batches)
     message = {**_frame(5), "prompt": INSTRUCTIONS[0]}

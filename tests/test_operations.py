@@ -345,8 +345,10 @@ def test_metrics_and_batching(tiny_engine: PolicyEngine) -> None:
 
 
 def test_expired_work_is_not_run(slow_model: Path) -> None:
+    # Request mode: in step mode the hasty request would board the slow one's flight.
     server = PolicyServer(
-        {"slow": load_engine(slow_model, threads=1)}, ServerConfig(port=0)
+        {"slow": load_engine(slow_model, threads=1)},
+        ServerConfig(port=0, batching={"mode": "request"}),
     ).start()
     try:
         with PolicyClient(server.target, timeout_s=120) as client:

@@ -210,6 +210,50 @@ class SlowDenoise:
             setattr(self.runtime, name, real)
 
 
+class RowWise:
+    """Wraps the runtime's ``encode`` and denoisers so that each row is computed alone (batch
+    1) and the rows are joined: the model then gives every row bit for bit what it gives it
+    alone, whatever it is batched with, and a test can compare a batched request with its seed
+    run alone exactly. Any difference left is the noise the row drew, which is what the
+    tests using it check."""
+
+    NAMES = ("encode", "denoise", "denoise_on_device")
+
+    def __init__(self, engine: PolicyEngine) -> None:
+        self.runtime = engine.runtime
+        self.real = {n: getattr(self.runtime, n) for n in self.NAMES if hasattr(self.runtime, n)}
+
+    def _encode(self, obs: Any) -> Any:
+        rows = len(next(iter(obs.values())))
+        real = self.real["encode"]
+        return self.runtime.join(
+            [real({k: v[i : i + 1] for k, v in obs.items()}) for i in range(rows)]
+        )
+
+    def _denoiser(self, name: str) -> Callable[..., Any]:
+        real = self.real[name]
+        # denoise gives numpy arrays on the host; denoise_on_device the runtime's arrays
+        join = self.runtime.join if name == "denoise_on_device" else cat
+
+        def call(context: Any, x: Any, level: Any) -> Any:
+            return join(
+                [real(context[i : i + 1], x[i : i + 1], level[i : i + 1]) for i in range(len(x))]
+            )
+
+        return call
+
+    def __enter__(self) -> RowWise:
+        self.runtime.encode = self._encode
+        for name in self.NAMES[1:]:
+            if name in self.real:
+                setattr(self.runtime, name, self._denoiser(name))
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for name, real in self.real.items():
+            setattr(self.runtime, name, real)
+
+
 def step_server(engine: PolicyEngine, **batching: Any) -> PolicyServer:
     config = ServerConfig(port=0, batching={"mode": "step", **batching})
     return PolicyServer({"tiny": engine}, config).start()
@@ -218,58 +262,73 @@ def step_server(engine: PolicyEngine, **batching: Any) -> PolicyServer:
 def test_server_short_request_joins_a_long_one_and_finishes_first(tiny_model: Path) -> None:
     engine = load_engine(tiny_model)
     server = step_server(engine)
+    batcher = server.models["tiny"].batcher
     window = observation(SPEC, (2,))
     done: dict[str, float] = {}
     got: dict[str, np.ndarray] = {}
     try:
+        inline = server.metrics.inline.labels("tiny")._value.get()  # type: ignore[attr-defined]
         with PolicyClient(server.target, timeout_s=60) as client, SlowDenoise(engine, 0.05) as slow:
 
             def call(name: str, steps: int, seed: int) -> None:
                 got[name] = client.predict(window, steps=steps, seed=seed).actions
                 done[name] = time.monotonic()
 
-            # The first runs inline (its model idle); hold the model with it, then queue a
-            # long and a short request: both board the worker's flight together, and the
-            # short one leaves it after 2 of the long one's 12 steps.
-            first = threading.Thread(target=call, args=("first", 4, 0))
-            first.start()
-            while not server.models["tiny"].batcher.busy():
-                time.sleep(0.002)
+            # The long request finds the model idle and nothing queued, so it runs inline
+            # (in its RPC thread). The short one, sent while it runs, must board the long
+            # one's flight at its next step and leave it after 2 of its 12 steps, not wait
+            # for all 12.
             long = threading.Thread(target=call, args=("long", 12, 1))
             long.start()
-            time.sleep(0.02)
+            while not batcher.busy():
+                time.sleep(0.002)
+            time.sleep(0.06)  # a step or so into the long plan
             short = threading.Thread(target=call, args=("short", 2, 2))
             short.start()
-            for t in (first, long, short):
+            for t in (long, short):
                 t.join()
+        assert server.metrics.inline.labels("tiny")._value.get() == inline + 1  # type: ignore[attr-defined]
         assert slow.most == 1  # never two model calls at once
         assert done["short"] < done["long"]
         mixed = [lv for lv in slow.levels if len(lv) > 1 and len(set(lv.tolist())) > 1]
         assert mixed, "no denoiser call had rows at different steps"
         bound = BATCHED_ATOL * engine.normalizer.actions.scale
         batch = {k: v[None] for k, v in window.items()}
-        for name, steps, seed in (("first", 4, 0), ("long", 12, 1), ("short", 2, 2)):
+        for name, steps, seed in (("long", 12, 1), ("short", 2, 2)):
             alone = engine.predict(batch, steps, [np.random.default_rng(seed)]).actions[0]
             assert (np.abs(got[name] - alone) <= bound).all(), name
     finally:
         server.stop()
 
 
-def test_server_a_failing_row_fails_alone(tiny_model: Path) -> None:
-    engine = load_engine(tiny_model)
+@pytest.fixture(scope="module")
+def noisy_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A model whose sampler draws fresh noise after every step but the last (ancestral)."""
+    head = {"type": "beso", "max_steps": 16, "sampler": "euler_ancestral"}
+    return write_model(tmp_path_factory.mktemp("noisy") / "noisy", tiny_config(head=head))
+
+
+def test_server_a_failing_row_fails_alone(noisy_model: Path) -> None:
+    """A step that fails after its rows drew their noise (a device error surfaces at the
+    copy back, after the work) is retried row by row: the bad row fails alone, and every
+    other row gets exactly the actions its seed gets alone (its generator rewound, not drawn
+    twice)."""
+    engine = load_engine(noisy_model)
     server = step_server(engine)
+    batcher = server.models["tiny"].batcher
     real_advance = engine.advance
 
     def advance(flight: Flight) -> Flight:
+        stepped = real_advance(flight)  # this step's noise is drawn
         if any(row.tag.steps == 5 for row in flight.rows):
             raise RuntimeError("this row's numbers break the model")
-        return real_advance(flight)
+        return stepped
 
     window = observation(SPEC, (2,))
     outcomes: dict[int, Any] = {}
     try:
         engine.advance = advance  # type: ignore[method-assign]
-        with PolicyClient(server.target, timeout_s=60) as client, SlowDenoise(engine, 0.03):
+        with PolicyClient(server.target, timeout_s=60) as client, RowWise(engine):
 
             def call(steps: int) -> None:
                 try:
@@ -278,18 +337,23 @@ def test_server_a_failing_row_fails_alone(tiny_model: Path) -> None:
                     outcomes[steps] = err
 
             threads = [threading.Thread(target=call, args=(s,)) for s in (3, 5, 6, 4)]
-            for t in threads:
-                t.start()
-                time.sleep(0.005)
+            with batcher._run_lock:  # the model busy: all four queue, then board together
+                for t in threads:
+                    t.start()
+                while len(batcher) < len(threads):
+                    time.sleep(0.002)
             for t in threads:
                 t.join()
             after = client.predict(window, steps=3, seed=3).actions  # still serving
         err = outcomes[5]
         assert isinstance(err, PolicyError) and err.code == grpc.StatusCode.INTERNAL
         assert "this row's numbers break the model" in err.message
+        batch = {k: v[None] for k, v in window.items()}
         for steps in (3, 6, 4):
+            alone = engine.predict(batch, steps, [np.random.default_rng(steps)]).actions[0]
             assert isinstance(outcomes[steps], np.ndarray), outcomes[steps]
-        np.testing.assert_allclose(after, outcomes[3], atol=1e-5)
+            np.testing.assert_array_equal(outcomes[steps], alone, err_msg=f"{steps} steps")
+        np.testing.assert_array_equal(after, outcomes[3])
     finally:
         engine.advance = real_advance  # type: ignore[method-assign]
         server.stop()

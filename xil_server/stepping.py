@@ -79,7 +79,8 @@ class Flight:
     """Rows in flight: ``x`` (B, Ta, Da) float32 (kept as ``arrays`` says), ``context``
     (B, ...), one :class:`Row` each. Immutable in use: every method returns a new Flight,
     so a step that fails leaves the flight as it was (and its rows can be retried one by
-    one)."""
+    one). Not so the rows' generators, which a step or a boarding draws from as it goes: a
+    caller that retries rewinds them first (the batcher saves ``bit_generator.state``)."""
 
     def __init__(
         self,

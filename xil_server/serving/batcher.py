@@ -15,9 +15,12 @@ Two modes (``mode``, ``batching.mode``):
   (:mod:`xil_server.stepping`); queued requests of any step count board between two steps
   while the flight has room (max_batch_size rows), and each row leaves when its plan is
   done. A request waits for the next step, not for a whole batch, and a short request is
-  not held for a long one's steps. Requests with a real-time chunking prefix run their whole
-  plan between two steps, batched with the other prefixed requests of their step count that
-  boarded with them.
+  not held for a long one's steps. An inline request is a flight of one, driven by its RPC
+  thread: requests that arrive meanwhile queue and board it between two steps, and when its
+  own row is done the thread parks the flight's other rows for the worker, which flies them
+  on (or the next inline request does, boarding them). Requests with a real-time chunking
+  prefix run their whole plan between two steps, batched with the other prefixed requests of
+  their step count that boarded with them.
 * ``request``: a batch holds one step count and runs start to end.
 
 In both, step counts take turns (round robin: whole batches in request mode, one boarding
@@ -30,7 +33,9 @@ Guarantees (docs/operations.md):
 * a request whose deadline passed or whose client cancelled is not run;
 * each request keeps its own noise generator: a seeded request draws the same noise alone or
   batched, and its actions agree within ``BATCHED_ATOL`` x the action scale;
-* a batch that fails is retried row by row, so one bad request fails alone;
+* a batch that fails is retried row by row, so one bad request fails alone; each row's
+  generator is first rewound to where it was before the batch (the batch may have drawn from
+  it: z_0, or in the device loop the whole plan's noise), so a seeded row gets its own noise;
 * a row whose actions are not finite is refused (INTERNAL naming the model) and counted;
 * the worker is supervised: an error outside a batch is logged, the model's health turns
   NOT_SERVING, the jobs in hand fail, and the worker restarts (health SERVING again);
@@ -124,6 +129,9 @@ class Batcher:
         self._queued = 0
         self._closed = False
         self._in_hand: list[Job] = []  # the batch being run (failed if the worker dies)
+        # Step mode: the rows an inline request's thread left in flight when its own row was
+        # done, for the worker (or the next inline request) to fly on; under _cond.
+        self._parked: Flight | None = None
         self._run_lock = threading.Lock()  # held by whoever runs the model: one call at a time
         self._inline = metrics.child(metrics.inline, name)
         self._queue_time = metrics.child(metrics.latency, name, "queue")
@@ -138,7 +146,9 @@ class Batcher:
 
     def submit(self, job: Job) -> Future[Result]:
         """Queue ``job``; or, greedy batching with the model idle and nothing queued, run it
-        now in the calling thread. The future is done when an inline run returns."""
+        now in the calling thread (step mode: as a flight that queued jobs board, its other
+        rows left to the worker once its own is done). The future is done when an inline
+        run returns."""
         with self._cond:
             if self._closed:
                 raise self._shutting_down()
@@ -153,6 +163,9 @@ class Batcher:
                 and self._queued == 0
                 and self._run_lock.acquire(blocking=False)
             )
+            if inline and self.mode == "step" and self._parked_rows() >= self.max_batch_size:
+                self._run_lock.release()  # no room in the parked flight: the worker boards it
+                inline = False
             if not inline:
                 queue = self._queues.setdefault(job.steps, deque())
                 if not queue:
@@ -163,13 +176,17 @@ class Batcher:
                 return job.future
         try:
             self._inline.inc()
-            self._run(job.steps, [job])
-        except Exception as err:  # outside the model call (which _run answers itself)
-            fail(job, self._internal(err))
+            if self.mode == "step":
+                self._fly(own=job)
+            else:
+                self._run(job.steps, [job])
+        except Exception as err:  # outside the model calls (which answer their jobs themselves)
+            self._fail_in_hand(self._internal(err), job)
         finally:
             self._run_lock.release()
         if job.deadline is not None and time.monotonic() > job.deadline:
-            # A model call cannot be interrupted: its RPC ends when the call does.
+            # A model call cannot be interrupted: its RPC ends when the call does (step mode:
+            # its row left the flight at the first step after the deadline).
             raise RequestError(
                 grpc.StatusCode.DEADLINE_EXCEEDED,
                 f"deadline passed while model {self.name!r} ran the request",
@@ -185,10 +202,14 @@ class Batcher:
             return self._queued
 
     def close(self) -> None:
-        """Stop the worker after its batch in progress; every queued request fails."""
+        """Stop the worker after its batch in progress (step mode: the rows in flight land,
+        none board); every queued request fails, and so do rows parked by an inline request
+        (the worker may be gone before it takes them)."""
         with self._cond:
             self._closed = True
             pending = [job for queue in self._queues.values() for job in queue]
+            pending += self._flight_jobs(self._parked)
+            self._parked = None
             self._queues.clear()
             self._turns.clear()
             self._queued = 0
@@ -203,13 +224,9 @@ class Batcher:
         while not self._closed:
             try:
                 self._loop()
-            except BaseException as err:
+            except BaseException:
                 log.exception("model %s: batching worker failed; restarting", self.name)
                 self.on_health(False)
-                for job in self._in_hand:
-                    fail(job, RequestError(grpc.StatusCode.INTERNAL, f"model {self.name!r}: "
-                                           f"the batching worker failed ({type(err).__name__})"))  # fmt: skip
-                self._in_hand = []
                 self.restarts += 1
                 time.sleep(RESTART_DELAY_S)
                 if not self._closed:
@@ -220,21 +237,37 @@ class Batcher:
             # The batch is taken once the model is ours: what queued behind an inline call
             # (or the previous batch) is one batch.
             with self._run_lock:
-                if self.mode == "step":
-                    self._fly()
-                    continue
-                batch = self._next_batch()
-                if batch is None:
-                    return
-                self._in_hand = batch
-                self._run(batch[0].steps, batch)
-                self._in_hand = []
+                try:
+                    if self.mode == "step":
+                        self._fly()
+                        continue
+                    batch = self._next_batch()
+                    if batch is None:
+                        return
+                    self._in_hand = batch
+                    self._run(batch[0].steps, batch)
+                    self._in_hand = []
+                except BaseException as err:
+                    # Failed while the model is still ours: an inline request that takes it
+                    # next sets _in_hand to its own jobs, which must not fail with these.
+                    self._fail_in_hand(RequestError(grpc.StatusCode.INTERNAL, f"model {self.name!r}: "
+                                       f"the batching worker failed ({type(err).__name__})"))  # fmt: skip
+                    raise
 
     def _wait_for_work(self) -> bool:
-        """Until a job is queued (True) or the batcher is closed (False)."""
+        """Until a job is queued or rows are parked (True), or the batcher is closed (False)."""
         with self._cond:
-            self._cond.wait_for(lambda: self._closed or self._queued > 0)
+            self._cond.wait_for(
+                lambda: self._closed or self._queued > 0 or self._parked is not None
+            )
             return not self._closed
+
+    def _fail_in_hand(self, err: RequestError, *more: Job) -> None:
+        """Fail the jobs in hand (and ``more``): run by whoever holds the model when an error
+        outside a model call ends its run, so no job it took out of the queue is lost."""
+        for job in [*self._in_hand, *more]:
+            fail(job, err)
+        self._in_hand = []
 
     def _fill(self, queued: Callable[[], int], oldest: float) -> bool:
         """Wait (holding ``_cond``) until ``queued()`` reaches max_batch_size or the oldest
@@ -274,25 +307,27 @@ class Batcher:
 
     # ------------------------------------------------------------------ step-level batching
 
-    def _fly(self) -> None:
-        """Step-level batching (``mode="step"``): the worker keeps one flight of rows, each
-        at its own step of its own plan, and makes one denoiser call per step for all of
-        them. Between two steps, queued requests board (any step count, step counts taking
-        turns, up to max_batch_size rows in flight), rows whose deadline passed or whose
-        caller is gone are failed and dropped, and rows whose plan is done are delivered.
-        Returns when nothing is in flight or queued."""
-        flight: Flight | None = None
-        first = True
+    def _fly(self, own: Job | None = None) -> None:
+        """Step-level batching (``mode="step"``): whoever holds the model keeps one flight of
+        rows, each at its own step of its own plan, and makes one denoiser call per step for
+        all of them. Between two steps, queued requests board (any step count, step counts
+        taking turns, up to max_batch_size rows in flight), rows whose deadline passed or
+        whose caller is gone are failed and dropped, and rows whose plan is done are
+        delivered. The worker (``own`` None) flies until nothing is in flight or queued; an
+        inline request's thread boards ``own`` first and flies until its row is done, then
+        parks the other rows (its caller waits for no one else's steps)."""
+        flight = self._unpark()
+        pending = [] if own is None else [own]
+        first = own is None and flight is None  # a new flight from the queue may fill first
         while True:
-            room = self.max_batch_size - (len(flight) if flight is not None else 0)
+            if own is not None and own.future.done() and self._park(flight):
+                return
+            room = self.max_batch_size - len(pending) - (len(flight) if flight else 0)
             jobs = self._board_jobs(room, wait=first)
             first = False
             # Out of the queue, so in hand: failed, not lost, if the worker dies before landing.
-            self._in_hand = self._flight_jobs(flight) + (jobs or [])
-            if jobs is None:  # closed: what is in flight fails with the pending jobs
-                for job in self._flight_jobs(flight):
-                    fail(job, self._shutting_down())
-                return
+            jobs, pending = pending + jobs, []
+            self._in_hand = self._flight_jobs(flight) + jobs
             live = self._live(jobs)
             # Real-time chunking prefixes (inpainting; guided needs the denoiser's
             # vector-Jacobian product) are not stepped: they run their whole plan, as one
@@ -310,18 +345,35 @@ class Batcher:
             self._in_hand = self._flight_jobs(flight)
             flight = self._land(self._step(self._expire(flight)))
 
-    def _board_jobs(self, room: int, wait: bool) -> list[Job] | None:
-        """Up to ``room`` queued jobs (None once closed), one at a time from the step count
-        whose turn it is (as batches take turns in request mode: with a full flight a job
-        waits for at most one job of each other step count queued before it); with
-        ``wait`` (an empty flight), first wait max_wait_ms for the batch to fill."""
+    def _parked_rows(self) -> int:
+        return len(self._parked) if self._parked is not None else 0
+
+    def _park(self, flight: Flight | None) -> bool:
+        """Leave ``flight`` (an inline request's, its own row done) for the worker; False
+        once closed (the worker is gone: the inline thread lands the rows itself)."""
+        with self._cond:
+            if flight is not None and self._closed:
+                return False
+            self._parked = flight
+            self._in_hand = []
+            self._cond.notify_all()
+            return True
+
+    def _unpark(self) -> Flight | None:
+        with self._cond:
+            flight, self._parked = self._parked, None
+            return flight
+
+    def _board_jobs(self, room: int, wait: bool) -> list[Job]:
+        """Up to ``room`` queued jobs, one at a time from the step count whose turn it is (as
+        batches take turns in request mode: with a full flight a job waits for at most one
+        job of each other step count queued before it); with ``wait`` (an empty flight),
+        first wait max_wait_ms for the batch to fill. Once closed none are queued: the rows
+        in flight land (as a batch in progress finishes in request mode), none board."""
         with self._cond:
             if wait and self._queued:
                 oldest = min(q[0].enqueued for q in self._queues.values())
-                if not self._fill(lambda: self._queued, oldest):
-                    return None
-            if self._closed:
-                return None
+                self._fill(lambda: self._queued, oldest)
             jobs: list[Job] = []
             while len(jobs) < room and self._queued:
                 jobs += self._take_turn(1)
@@ -331,7 +383,7 @@ class Batcher:
         """Encode ``jobs`` into new rows (one encode call; alone, row by row, if it fails)."""
         if not jobs:
             return None
-        return self._row_by_row(self._encode, jobs, lambda: [(j, [j]) for j in jobs])
+        return self._row_by_row(self._encode, jobs, jobs, lambda: [(j, [j]) for j in jobs])
 
     def _encode(self, jobs: list[Job]) -> Flight:
         obs = rows_of(jobs)
@@ -348,7 +400,7 @@ class Batcher:
         if flight is None:
             return None
         rows = lambda: [(r.tag, flight.take([i])) for i, r in enumerate(flight.rows)]  # noqa: E731
-        return self._row_by_row(self._advance, flight, rows)
+        return self._row_by_row(self._advance, flight, self._flight_jobs(flight), rows)
 
     def _advance(self, flight: Flight) -> Flight:
         stepped = self.engine.advance(flight)
@@ -356,10 +408,16 @@ class Batcher:
         return stepped
 
     def _row_by_row(
-        self, run: Callable[[T], Flight], whole: T, parts: Callable[[], list[tuple[Job, T]]]
+        self,
+        run: Callable[[T], Flight],
+        whole: T,
+        jobs: list[Job],
+        parts: Callable[[], list[tuple[Job, T]]],
     ) -> Flight | None:
-        """``run(whole)``; if that fails, ``run`` on each job's part alone, so a job that fails
-        alone fails (INTERNAL) and the others go on, joined (None if none is left)."""
+        """``run(whole)`` (the rows of ``jobs``); if that fails, ``run`` on each job's part
+        alone, its generator rewound first, so a job that fails alone fails (INTERNAL) and
+        the others go on, joined (None if none is left)."""
+        rewind = rewinder(jobs)
         try:
             return run(whole)
         except Exception as err:
@@ -369,6 +427,7 @@ class Batcher:
                 return None
         out: Flight | None = None
         for job, part in alone:
+            rewind(job)
             try:
                 one = run(part)
             except Exception as row_err:
@@ -439,6 +498,7 @@ class Batcher:
 
     def _run_live(self, steps: int, live: list[Job]) -> None:
         """Run jobs already checked by :meth:`_live` (running, not expired) start to end."""
+        rewind = rewinder(live)
         try:
             pred = self._predict(steps, live)
         except Exception as err:  # a failed batch: each row again alone, so one bad row fails alone
@@ -446,6 +506,7 @@ class Batcher:
                 fail(live[0], self._internal(err))
                 return
             for job in live:
+                rewind(job)
                 try:
                     self._deliver([job], self._predict(steps, [job]))
                 except Exception as row_err:
@@ -503,6 +564,18 @@ def rows_of(jobs: list[Job]) -> dict[str, np.ndarray]:
     if len(jobs) == 1:
         return jobs[0].window
     return {k: np.concatenate([j.window[k] for j in jobs]) for k in jobs[0].window}
+
+
+def rewinder(jobs: list[Job]) -> Callable[[Job], None]:
+    """Save the jobs' generator states now; the function returned sets a job's generator back
+    to its saved state (before a retry: a failed call may have drawn from it, the noise of a
+    row alone must be the noise of its seed)."""
+    saved = {id(job): job.rng.bit_generator.state for job in jobs}
+
+    def rewind(job: Job) -> None:
+        job.rng.bit_generator.state = saved[id(job)]
+
+    return rewind
 
 
 def _past(deadline: float | None, now: float) -> bool:
