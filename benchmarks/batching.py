@@ -32,7 +32,7 @@ from pathlib import Path
 from benchmarks.common import percentiles, start_server, stop_server, write_result
 from clients.client import PolicyClient
 from xil_server.runtime.engine import example_observations, load_engine
-from xil_server.serving.server import default_model_dir
+from xil_server.serving.run import default_model_dir
 
 MODES = ("off", "request", "step")
 DEFAULT_STEPS = "2,4,8,16"

@@ -28,9 +28,9 @@ from benchmarks.common import percentiles, start_server, stop_server, time_round
 from clients.client import PolicyClient
 from xil.inference import open_inference_grpc_pb2 as oip
 from xil.inference import open_inference_grpc_pb2_grpc as oip_grpc
-from xil_server.doors.oip import datatype_of
 from xil_server.runtime.engine import example_observations, load_engine
-from xil_server.serving.server import default_model_dir
+from xil_server.serving.doors.oip import datatype_of
+from xil_server.serving.run import default_model_dir
 
 # One request through a door: the seed in, the actions (H, D) out.
 Call = Callable[[int], np.ndarray]

@@ -51,7 +51,7 @@ from clients.client import PolicyClient
 from xil import tensors
 from xil.v1 import policy_pb2 as pb
 from xil_server.runtime.engine import example_observations, load_engine
-from xil_server.serving.server import default_model_dir
+from xil_server.serving.run import default_model_dir
 
 PREDICT = "/xil.v1.PolicyService/Predict"
 STREAM = "/xil.v1.PolicyService/StreamActions"

@@ -33,7 +33,7 @@ from benchmarks.common import start_server, stop_server, write_result
 from benchmarks.doors import compare, free_port, openpi_door, predict_door
 from clients.client import PolicyClient
 from xil_server.runtime.engine import example_observations, load_engine
-from xil_server.serving.server import default_model_dir
+from xil_server.serving.run import default_model_dir
 
 
 def serve_openpi(model_dir: Path, port: int) -> None:

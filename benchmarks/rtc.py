@@ -36,7 +36,7 @@ from clients.client import PolicyClient, RtcPrefix
 from xil_server.export.onnx import export_model
 from xil_server.rtc import Prefix
 from xil_server.runtime.engine import PolicyEngine, example_observations, load_engine
-from xil_server.serving.server import default_model_dir
+from xil_server.serving.run import default_model_dir
 
 EXECUTED, DELAY, HORIZON = 3, 3, 5
 

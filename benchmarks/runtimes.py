@@ -37,7 +37,7 @@ import numpy as np
 from benchmarks.common import paper_sized_model, time_round, write_result
 from xil_server.export.onnx import export_model
 from xil_server.runtime.engine import PolicyEngine, example_observations, load_engine
-from xil_server.serving.server import default_model_dir
+from xil_server.serving.run import default_model_dir
 
 
 def time_pair(

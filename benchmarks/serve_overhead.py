@@ -58,7 +58,7 @@ from clients.client import PolicyClient, decode_chunk, request_options
 from xil.v1 import policy_pb2 as pb
 from xil_server.runtime.engine import example_observations, load_engine
 from xil_server.serving.process import spawn_server
-from xil_server.serving.server import default_model_dir
+from xil_server.serving.run import default_model_dir
 
 PHASES = ("queue", "codec", "inference")  # xil_request_phase_seconds, per model
 CALL_PHASES = ("receive", "handler")  # xil_call_phase_seconds, method Predict

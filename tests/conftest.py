@@ -22,7 +22,7 @@ from xil_server.normalization import NormalizationConfig, Normalizer
 from xil_server.policy import Policy
 from xil_server.runtime.engine import PolicyEngine, load_engine
 from xil_server.serving.config import ServerConfig
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.server import PolicyServer
 
 ROOT = Path(__file__).resolve().parent.parent
 

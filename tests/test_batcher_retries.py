@@ -21,7 +21,7 @@ from tests.test_step_batching import RowWise
 from xil_server.runtime.engine import load_engine
 from xil_server.serving.batcher import MODES
 from xil_server.serving.config import ServerConfig
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.server import PolicyServer
 
 BAD_HINGE = 1234.5  # a row the injected fault refuses
 # What each mode runs on a batch's new rows, all their noise drawn by the time it returns:

@@ -15,7 +15,7 @@ from tests.test_operations import pki  # noqa: F401  (the fixture: a CA, server 
 from xil_cli.main import main
 from xil_server.runtime.engine import PolicyEngine, load_engine
 from xil_server.serving.config import ServerConfig
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.server import PolicyServer
 
 TOKEN = "s3cret-token"
 

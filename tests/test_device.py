@@ -24,7 +24,7 @@ from xil_server.runtime.onnx_runtime import CUDA_PROVIDER, providers
 from xil_server.runtime.torch_runtime import TorchRuntime
 from xil_server.samplers import make_plan, request_noise, run_plan
 from xil_server.serving.config import ServerConfig
-from xil_server.serving.server import load_models
+from xil_server.serving.run import load_models
 
 NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
 

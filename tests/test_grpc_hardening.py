@@ -24,10 +24,11 @@ from tests.conftest import ROOT, SPEC, observation
 from xil import tensors
 from xil.v1 import policy_pb2 as pb
 from xil.v1 import policy_pb2_grpc as pb_grpc
-from xil_server.doors.oip import SHUT_DOWN, _results
 from xil_server.runtime.engine import PolicyEngine
 from xil_server.serving.config import ConfigError, ServerConfig, load_server_config
-from xil_server.serving.service import Answer, PolicyServer
+from xil_server.serving.core import Answer
+from xil_server.serving.doors.oip import SHUT_DOWN, _results
+from xil_server.serving.server import PolicyServer
 from xil_server.serving.validation import RequestError
 
 TOKEN = "hardening-token"
@@ -226,7 +227,7 @@ def test_a_session_still_works_after_the_attacks(guarded: PolicyServer) -> None:
 
 
 def test_receive_limit_is_the_largest_request_a_door_takes(guarded: PolicyServer) -> None:
-    assert guarded.receive_limit == max(guarded.servicer.request_limit, guarded.oip.infer_limit)
+    assert guarded.receive_limit == max(guarded.core.request_limit, guarded.oip.infer_limit)
     assert guarded.receive_limit < guarded.config.max_message_bytes
 
 
@@ -272,7 +273,7 @@ def test_a_certificate_that_does_not_load_is_named(tmp_path: Path) -> None:
 
 def test_open_files_limit_is_raised_to_the_hard_limit() -> None:
     code = (
-        "import resource; from xil_server.serving.server import raise_open_files_limit;"
+        "import resource; from xil_server.serving.run import raise_open_files_limit;"
         "resource.setrlimit(resource.RLIMIT_NOFILE, (256, 2048));"
         "print(*raise_open_files_limit())"
     )

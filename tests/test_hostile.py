@@ -33,8 +33,8 @@ from xil_server.runtime.engine import PolicyEngine, example_observations, load_e
 from xil_server.serving.batcher import BATCHED_ATOL, MODES
 from xil_server.serving.config import ConfigError, ServerConfig, load_server_config
 from xil_server.serving.process import spawn_server
-from xil_server.serving.server import SHIPPED_MODEL
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.run import SHIPPED_MODEL
+from xil_server.serving.server import PolicyServer
 
 TOKEN = "hostile-test-token"
 AUTH = (("authorization", f"Bearer {TOKEN}"),)
@@ -254,7 +254,7 @@ def test_no_call_state_is_retained(hostile: PolicyServer) -> None:
     time.sleep(0.2)
     for s in stalled:
         s.close()
-    wait_for(lambda: len(hostile.sessions) == 0 and len(hostile.servicer.threads) == 0)
+    wait_for(lambda: len(hostile.sessions) == 0 and len(hostile.core.threads) == 0)
     gc.collect()
     contexts = [o for o in gc.get_objects() if type(o).__name__ == "_Context"]
     live = [c for c in contexts if c.is_active()]
@@ -487,7 +487,7 @@ def test_a_waiting_request_lets_go_at_its_deadline(slow_engine: PolicyEngine) ->
             stub.Predict(good_request(denoising_steps=1), timeout=0.2)
         assert info.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
         # Its RPC thread is free again while the worker is still busy with the slow ones.
-        wait_for(lambda: len(server.servicer.threads) == 2)
+        wait_for(lambda: len(server.core.threads) == 2)
         assert running(server)
         for call in slow:
             call.result()

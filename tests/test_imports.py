@@ -110,16 +110,12 @@ def test_cycle_finder_finds_a_lazy_circle() -> None:
     assert _cycles(graph) == [["p.a", "p.b", "p.c"]]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 26 item 1: the serving core refactor removes the service<->doors circle",
-)
 def test_serving_and_doors_import_no_circle() -> None:
-    """No module of ``xil_server/serving/`` or ``xil_server/doors/`` lies on an import cycle,
+    """No module of ``xil_server/serving/`` (its doors included) lies on an import cycle,
     whether the circle stays among them or passes through other modules. Imports inside
     functions count: a lazy import hides the circle from Python, not from the design."""
     graph = grimp.build_graph(*ROOTS, cache_dir=None)
-    serving = {"xil_server.serving", "xil_server.doors"}
+    serving = {"xil_server.serving"}
     for package in list(serving):
         serving |= graph.find_descendants(package)
     circles = [c for c in _cycles(graph) if serving & set(c)]

@@ -37,8 +37,8 @@ from xil_server.policy import Policy
 from xil_server.runtime.engine import PolicyEngine, load_engine
 from xil_server.runtime.onnx_runtime import LANGUAGE_FILE
 from xil_server.serving.config import ServerConfig
-from xil_server.serving.server import load_engine_for
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.run import load_engine_for
+from xil_server.serving.server import PolicyServer
 
 STATE = ENCODER_EXAMPLES["state"]
 TASKS = ENCODER_EXAMPLES["task_embedding"]

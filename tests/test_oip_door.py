@@ -31,7 +31,8 @@ from xil.v1 import policy_pb2_grpc as pb_grpc
 from xil_server.runtime.engine import PolicyEngine, load_engine
 from xil_server.serving.batcher import BATCHED_ATOL
 from xil_server.serving.config import ServerConfig
-from xil_server.serving.service import PolicyServer, model_health_name
+from xil_server.serving.core import model_health_name
+from xil_server.serving.server import PolicyServer
 
 PEERS_VENV = ROOT / ".venv-peers"
 TOKEN = "oip-test-token"

@@ -35,7 +35,7 @@ from xil_server.runtime.engine import PolicyEngine, load_engine
 from xil_server.runtime.onnx_runtime import OnnxRuntime
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.process import spawn_server
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.server import PolicyServer
 
 # Run in the server subprocess: any import of torch fails, as on a torch-free machine.
 BLOCK_TORCH = """

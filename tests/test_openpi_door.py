@@ -33,11 +33,11 @@ from tests.conftest import SPEC as TINY_SPEC
 from xil import msgpack_arrays
 from xil_server.checkpoint import read_json
 from xil_server.config import PolicySpec
-from xil_server.doors.openpi import announced_url
 from xil_server.runtime.engine import load_engine
 from xil_server.serving.config import ConfigError, OpenpiConfig, ServerConfig, load_server_config
+from xil_server.serving.doors.openpi import announced_url
 from xil_server.serving.process import spawn_server
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.server import PolicyServer
 
 ROOT = Path(__file__).resolve().parents[1]
 PEERS_VENV = ROOT / ".venv-peers"
@@ -423,7 +423,7 @@ def test_draining_refuses_new_connections_and_closes_open_ones(tiny_engine: Any)
     try:
         with client(url) as (ws, _):
             assert _get(url, "/healthz") == (200, "OK\n")
-            server.servicer.draining.set()  # what drain() does first
+            server.core.drain()  # what PolicyServer.drain() does first
             assert _get(url, "/healthz") == (503, "the server is draining: retry elsewhere\n")
             with pytest.raises(InvalidStatus) as err, client(url):
                 pass

@@ -27,11 +27,11 @@ from websockets.sync.client import connect
 from tests.conftest import SPEC, observation
 from tests.test_operations import pki  # noqa: F401  (the fixture: a CA, server and client certs)
 from xil import msgpack_arrays
-from xil_server.doors.openpi import announced_url
 from xil_server.runtime.engine import PolicyEngine
 from xil_server.serving.config import ServerConfig
+from xil_server.serving.doors.openpi import announced_url
 from xil_server.serving.process import spawn_server
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.server import PolicyServer
 
 ALLOWED = "https://lab.example.org"
 TOKEN = "openpi-security-token"
@@ -237,12 +237,12 @@ def test_connections_in_their_handshake_are_capped(door: PolicyServer) -> None:
 
 
 def test_half_sent_handshakes_do_not_exhaust_descriptors(tiny_model: Path) -> None:
-    """Under a hard limit of 256 open files (no room to raise it), 400 half-sent websocket
-    handshakes: the door closes those beyond its cap, so health checks and new clients are
-    still served."""
+    """Under a hard limit of 1024 open files (no room to raise it), 1100 half-sent websocket
+    handshakes (an outside review's attack): the door closes those beyond its cap, so health
+    checks and new clients are still served and the process never runs out of descriptors."""
 
     def limit() -> None:
-        resource.setrlimit(resource.RLIMIT_NOFILE, (256, 256))
+        resource.setrlimit(resource.RLIMIT_NOFILE, (1024, 1024))
 
     args = ["--model", str(tiny_model), "--port", "0", "--openpi-port", "0"]
     proc, target = spawn_server(
@@ -253,7 +253,7 @@ def test_half_sent_handshakes_do_not_exhaust_descriptors(tiny_model: Path) -> No
         assert proc.stdout is not None
         ws_url = announced_url(proc.stdout)
         port = int(ws_url.rsplit(":", 1)[1])
-        held = half_handshakes(port, 400)
+        held = half_handshakes(port, 1100)
         time.sleep(0.5)
         stub = health_pb2_grpc.HealthStub(grpc.insecure_channel(target))
         reply = stub.Check(health_pb2.HealthCheckRequest(), timeout=5)
@@ -266,9 +266,7 @@ def test_half_sent_handshakes_do_not_exhaust_descriptors(tiny_model: Path) -> No
             s.close()
         proc.kill()
         out = proc.communicate(timeout=30)[0]
-    # A burst of connects larger than the accept backlog may touch the limit for a moment
-    # (asyncio then pauses accepting for a second, once); without the cap it never ends.
-    assert out.count("out of system resource") <= 1, out[-2000:]
+    assert "Too many open files" not in out, out[-2000:]
 
 
 # --------------------------------------------------------------------------- message bounds

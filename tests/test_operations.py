@@ -31,8 +31,8 @@ from xil_server.runtime.engine import PolicyEngine, load_engine
 from xil_server.serving.batcher import BATCHED_ATOL
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.process import spawn_server
-from xil_server.serving.server import load_models
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.run import load_models
+from xil_server.serving.server import PolicyServer
 
 SLOW_STEPS = 3000  # about a second of denoising for the tiny model
 
@@ -449,7 +449,7 @@ def test_concurrent_rpc_cap(slow_model: Path) -> None:
         with PolicyClient(server.target, timeout_s=120) as client:
             slow = threading.Thread(target=lambda: client.predict(window, steps=SLOW_STEPS))
             slow.start()
-            wait_for(lambda: len(server.servicer.work) == 1)  # the one allowed request runs
+            wait_for(lambda: len(server.core.work) == 1)  # the one allowed request runs
             stub = pb_grpc.PolicyServiceStub(grpc.insecure_channel(server.target))
             request = pb.PredictRequest(observations=tensors.encode_map(window))
             with pytest.raises(grpc.RpcError) as info:

@@ -18,7 +18,7 @@ from xil.v1 import policy_pb2 as pb
 from xil_server.normalization import Affine
 from xil_server.runtime.engine import load_engine
 from xil_server.serving.config import ServerConfig
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.server import PolicyServer
 from xil_server.serving.validation import (
     MAX_NORMALIZED,
     RequestError,

@@ -1,6 +1,7 @@
 """The README's figures are the files' figures: every success rate or benchmark ratio it
 quotes next to a link to a results/ file equals that file, every evaluation summary it shows
-agrees with the committed report of the same model and seeds, and every link resolves."""
+agrees with the committed report of the same model and seeds, and every link resolves. It
+stays a guide: short, naming every shipped model, linking every docs/ page."""
 
 from __future__ import annotations
 
@@ -123,3 +124,22 @@ def test_links_resolve(page: Path) -> None:
     for line in page.read_text().splitlines():
         for path in linked(line, page.parent):
             assert path.exists() or path in PENDING, f"{page.name}: {path} does not exist"
+
+
+def test_readme_stays_a_guide() -> None:
+    """Studies and their discussion live in results/ (results/README.md indexes them)."""
+    assert len(README.splitlines()) <= 260
+    assert "results/README.md" in README
+
+
+def test_readme_names_every_shipped_model() -> None:
+    shipped = sorted(p.name for p in (ROOT / "models").iterdir() if (p / "config.json").is_file())
+    assert shipped
+    for name in shipped:
+        assert f"| `{name}`" in README, f"the README's model table lacks {name}"
+
+
+def test_readme_links_every_docs_page() -> None:
+    pages = set(linked(README))
+    missing = [p.name for p in sorted((ROOT / "docs").glob("*.md")) if p.resolve() not in pages]
+    assert not missing, f"link these from the README: {missing}"

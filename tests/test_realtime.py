@@ -43,7 +43,7 @@ from tests.conftest import ROOT, SHIPPED_MODEL, tiny_config, write_model
 from xil_server.config import ObservationSpec, PolicySpec, StateEncoderConfig
 from xil_server.runtime.engine import load_engine
 from xil_server.serving.config import ServerConfig
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.server import PolicyServer
 
 KEYS = ("robot0_eef_pos", "cube_pos")
 SPEC = PolicySpec(

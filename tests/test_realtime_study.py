@@ -18,7 +18,7 @@ from tests.conftest import SHIPPED_MODEL
 from xil_cli.realtime_study import StudyConfig, cell_stats, notes, run_study
 from xil_server.runtime.engine import load_engine
 from xil_server.serving.config import ServerConfig
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.server import PolicyServer
 
 
 @pytest.fixture(scope="module")

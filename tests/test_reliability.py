@@ -21,7 +21,7 @@ from xil.v1 import policy_pb2_grpc as pb_grpc
 from xil_server.runtime.engine import PolicyEngine
 from xil_server.serving.batcher import BATCHED_ATOL
 from xil_server.serving.config import ServerConfig
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.server import PolicyServer
 from xil_server.serving.sessions import chunk_generator
 
 TOKEN = "s3cret-token"

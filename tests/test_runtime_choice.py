@@ -22,8 +22,8 @@ from xil_server.runtime.onnx_runtime import ENCODE_FILE
 from xil_server.serving import runtimes
 from xil_server.serving.config import ServerConfig, load_server_config
 from xil_server.serving.process import spawn_server
+from xil_server.serving.run import load_models
 from xil_server.serving.runtimes import ExportSettings, export_path
-from xil_server.serving.server import load_models
 
 
 def tree(path: Path) -> dict[str, int]:

@@ -26,7 +26,7 @@ from xil_server.samplers import make_plan, run_plan
 from xil_server.serving.batcher import MODES
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.metrics import Metrics
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.server import PolicyServer
 from xil_server.serving.validation import _bounds64, decode_window
 
 
@@ -208,7 +208,7 @@ def test_a_tensor_s_bytes_are_read_once() -> None:
 
 MAPPED_PROBE = """
 import ctypes, ctypes.util, numpy as np
-from xil_server.serving.server import return_large_buffers
+from xil_server.serving.run import return_large_buffers
 
 class MallInfo2(ctypes.Structure):
     _fields_ = [(n, ctypes.c_size_t) for n in (

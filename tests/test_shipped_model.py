@@ -16,8 +16,8 @@ from clients.sim.expert import LiftExpert
 from tests.conftest import SHIPPED_MODEL
 from xil_server.runtime.engine import load_engine
 from xil_server.serving.config import ServerConfig
-from xil_server.serving.server import default_model_dir
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.run import default_model_dir
+from xil_server.serving.server import PolicyServer
 
 
 @pytest.fixture(scope="module")

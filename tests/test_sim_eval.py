@@ -21,7 +21,7 @@ from training.dataset import DemoDataset
 from xil_server.config import ObservationSpec, PolicySpec, ResNetEncoderConfig, StateEncoderConfig
 from xil_server.runtime.engine import load_engine
 from xil_server.serving.config import ServerConfig
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.server import PolicyServer
 
 _GL_REASON = gl_unavailable_reason()
 

@@ -30,7 +30,7 @@ from xil_server.samplers import make_plan, request_noise, run_plan
 from xil_server.serving.batcher import BATCHED_ATOL, Batcher, Job
 from xil_server.serving.config import ServerConfig, load_server_config
 from xil_server.serving.metrics import Metrics
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.server import PolicyServer
 from xil_server.serving.validation import RequestError
 from xil_server.stepping import Flight
 

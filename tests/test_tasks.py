@@ -159,7 +159,7 @@ def task_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     from xil_server.config import ObservationSpec, PolicySpec, StateEncoderConfig
     from xil_server.runtime.engine import load_engine
     from xil_server.serving.config import ServerConfig
-    from xil_server.serving.service import PolicyServer
+    from xil_server.serving.server import PolicyServer
 
     engines = {}
     for task, spec in TASKS.items():

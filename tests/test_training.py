@@ -462,7 +462,7 @@ def test_recording_settings_reach_the_served_policy_info(demos: Path, tmp_path: 
 
     from xil_server.runtime.engine import load_engine
     from xil_server.serving.config import ServerConfig
-    from xil_server.serving.service import PolicyServer
+    from xil_server.serving.server import PolicyServer
 
     data = tmp_path / "demos.hdf5"
     shutil.copy(demos, data)

@@ -34,7 +34,7 @@ from training.trainer import Trainer, latest_checkpoint
 from xil_server.config import parse_value, set_override
 from xil_server.runtime.engine import load_engine
 from xil_server.serving.config import ServerConfig
-from xil_server.serving.service import PolicyServer
+from xil_server.serving.server import PolicyServer
 
 MEMBER_AXES = {
     "backbone": "policy.backbone",

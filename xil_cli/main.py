@@ -91,7 +91,7 @@ SERVE_FLAGS = {
 def _serve(args: argparse.Namespace) -> int:
     from xil_server.config import parse_overrides
     from xil_server.serving.config import load_server_config
-    from xil_server.serving.server import serve
+    from xil_server.serving.run import serve
 
     overrides = {field: getattr(args, flag) for flag, field in SERVE_FLAGS.items()}
     overrides = {k: str(v) if isinstance(v, Path) else v for k, v in overrides.items()}

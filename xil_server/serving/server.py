@@ -1,151 +1,244 @@
-"""Load the configured models, serve them until SIGTERM/SIGINT, then drain gracefully."""
+"""The gRPC server: the inference core and its three doors wired into one ``grpc.server``
+(xil.v1 and the Open Inference Protocol on one port, openpi's websocket door on another), with
+health, reflection, authentication, TLS, limits and drain.
+
+Build with :class:`PolicyServer` for already-loaded engines; ``xil serve`` (:mod:`.run`) loads
+them from the configuration and runs the server until SIGTERM.
+"""
 
 from __future__ import annotations
 
-import logging
-import os
-import signal
-import sys
-import threading
-import time
-from pathlib import Path
+from concurrent import futures
 
-from xil_server.checkpoint import CONFIG_FILE, CheckpointError
-from xil_server.memory import M_ARENA_MAX, M_MMAP_THRESHOLD, malloc_trim, mallopt
-from xil_server.runtime.engine import PolicyEngine, load_engine
-from xil_server.serving import runtimes
-from xil_server.serving.config import ServerConfig
-from xil_server.serving.service import PolicyServer
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
 
-log = logging.getLogger("xil.serve")
+from xil_server.runtime.engine import PolicyEngine
+from xil_server.serving.auth import TokenAuthInterceptor
+from xil_server.serving.batcher import Batcher
+from xil_server.serving.calls import BoundedStream, BoundedUnary
+from xil_server.serving.config import ConfigError, ServerConfig
+from xil_server.serving.core import SERVICE_NAME, InferenceCore, ModelHandle, model_health_name
+from xil_server.serving.doors import oip, xil_v1
+from xil_server.serving.doors.openpi import OpenpiDoor
+from xil_server.serving.metrics import Metrics
+from xil_server.serving.sessions import SessionRegistry
 
-# The model shipped in the repository (``models/``), served when no model is configured.
-SHIPPED_MODEL = Path(__file__).resolve().parents[2] / "models" / "lift-state-beso"
-
-
-def default_model_dir() -> Path:
-    return Path(os.environ.get("XIL_MODEL", SHIPPED_MODEL))
+REFLECTION_PREFIX = "/grpc.reflection."  # v1alpha, and v1 where grpcio-reflection serves it
 
 
-def load_engine_for(path: Path, config: ServerConfig) -> PolicyEngine:
-    """``path`` in the configured runtime (``--runtime``, see :mod:`.runtimes`)."""
-    path = runtimes.resolve(Path(path), config)
-    return load_engine(
-        path, config.device, config.threads, config.instruction_cache, config.compile
-    )
+class AddressInUse(ConfigError):
+    """The configured address is taken: the server binds exclusively (no SO_REUSEPORT), so
+    a second server never silently shares a port and its traffic with the first."""
 
 
-def load_models(config: ServerConfig) -> dict[str, PolicyEngine]:
-    """Every configured model, or a refusal naming the model that cannot be loaded."""
-    if config.models is not None:
-        dirs = sorted(p for p in Path(config.models).iterdir() if (p / CONFIG_FILE).is_file())
-        if not dirs:
-            raise CheckpointError(f"{config.models}: no model directories (with {CONFIG_FILE})")
-        return {d.name: load_engine_for(d, config) for d in dirs}
-    path = Path(config.model) if config.model is not None else default_model_dir()
-    engine = load_engine_for(path, config)
-    return {config.model_name or engine.meta.name: engine}
+class PolicyServer:
+    """Build, start and drain the service for already-loaded engines."""
 
+    def __init__(
+        self, engines: dict[str, PolicyEngine], config: ServerConfig | None = None
+    ) -> None:
+        if not engines:
+            raise ValueError("no models to serve")
+        self.config = config = config or ServerConfig()
+        self.metrics = Metrics()
+        self.health = health.HealthServicer()
+        self.sessions = SessionRegistry(
+            config.sessions.max_sessions,
+            config.sessions.idle_timeout_s,
+            self.metrics.active_sessions.set,
+        )
+        self.models = {name: self._handle(name, engine) for name, engine in engines.items()}
+        default = config.default_model or next(iter(sorted(self.models)))
+        if default not in self.models:
+            raise ValueError(f"default_model {default!r} is not among {sorted(self.models)}")
+        self.core = InferenceCore(self.models, default, config, self.metrics, self.sessions)
+        # The three doors, peers over the core: xil.v1 and the Open Inference Protocol
+        # (KServe v2 / Triton) on the gRPC port, openpi's websocket protocol on its own.
+        self.xil_v1 = xil_v1.PolicyDoor(self.core)
+        self.oip = oip.OpenInferenceDoor(self.core, self.health)
+        self.receive_limit = min(
+            config.max_message_bytes, max(self.core.request_limit, self.oip.infer_limit)
+        )
+        # No maximum_concurrent_rpcs: grpcio would count calls from their arrival, before
+        # authentication and before their message (calls.py); the core limits instead.
+        self.executor = futures.ThreadPoolExecutor(
+            max_workers=config.max_workers, thread_name_prefix="rpc"
+        )
+        self.server = grpc.server(
+            self.executor,
+            interceptors=self._interceptors(),
+            options=[
+                # No request larger than the largest any door takes is buffered: grpc-core
+                # refuses it (RESOURCE_EXHAUSTED) before it holds the bytes.
+                ("grpc.max_receive_message_length", self.receive_limit),
+                ("grpc.max_send_message_length", config.max_message_bytes),
+                ("grpc.so_reuseport", 0),
+                # A TCP connection that has not finished its TLS/HTTP2 handshake in time is
+                # closed (grpc-core's default is 120 s: one file descriptor each meanwhile).
+                ("grpc.server_handshake_timeout_ms", int(config.first_message_s * 1000)),
+            ],
+        )
+        self.server.add_generic_rpc_handlers((self.xil_v1.handlers(), *self.oip.handlers()))
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
+        if config.reflection.enabled:
+            reflection.enable_server_reflection(
+                (SERVICE_NAME, oip.SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME),
+                self.server,
+            )
+        self.openpi = self._openpi_door()  # before _bind: a failed bind closes it
+        self.port = self._bind(f"{config.host}:{config.port}")
+        self.metrics_port: int | None = None
 
-# 8 MiB, not less: a model's own buffers at small batches stay below it (a 128 px camera's
-# first convolution is 1 MiB at batch 1) and are reused from the heap; mapped, each would
-# cost its page faults again on every request (benchmarks/serve_overhead.py shows it for
-# the two-camera model). Near-limit requests (16 MiB in benchmarks.load --hostile, 64 MiB by
-# default) are mapped and returned.
-LARGE_BUFFER_BYTES = 8 << 20
-TRIM_EVERY_S = 5.0
+    def _openpi_door(self) -> OpenpiDoor | None:
+        """openpi's websocket protocol over the core (``openpi.port``), or None."""
+        if self.config.openpi.port is None:
+            return None
+        tls = self.config.tls.server_context() if self.config.tls is not None else None
+        return OpenpiDoor(
+            self.core, self.config.openpi, self.config.host, self.config.tokens(), tls
+        )
 
+    def _handle(self, name: str, engine: PolicyEngine) -> ModelHandle:
+        def on_health(serving: bool) -> None:
+            # A failed batching worker turns the model NOT_SERVING until it has restarted.
+            status = health_pb2.HealthCheckResponse
+            self.health.set(
+                model_health_name(name), status.SERVING if serving else status.NOT_SERVING
+            )
+            if not serving:
+                self.metrics.worker_restarts.labels(name).inc()
 
-def return_large_buffers() -> bool:
-    """Serve allocations of 8 MiB and more with their own mmap, returned to the system on
-    free. glibc's default threshold rises after a large buffer is freed, so the next large
-    request messages land in the heap, fragment it, and the server's resident memory grows
-    round after round of near-limit requests.
+        batching = self.config.batching
+        batcher = Batcher(
+            name,
+            engine,
+            self.metrics,
+            batching.max_batch_size,
+            batching.max_wait_ms,
+            batching.max_queue,
+            on_health,
+            batching.mode,
+        )
+        return ModelHandle(name, engine, batcher)
 
-    Every thread allocates from the one main arena: with a fixed threshold glibc also stops
-    raising its trim threshold, and a thread arena (each RPC thread that runs a request
-    inline gets one) then hands its free top back and faults it in again on every request.
-    A no-op (False) off glibc."""
-    return mallopt((M_ARENA_MAX, 1), (M_MMAP_THRESHOLD, LARGE_BUFFER_BYTES))
+    def _interceptors(self) -> list[grpc.ServerInterceptor]:
+        # Health checks need no token: stalled ones are bounded like PolicyService calls,
+        # on the threads kept for them. The Open Inference Protocol's probes are answered
+        # from the health service, and bounded the same way.
+        health_check = BoundedUnary(
+            ("/grpc.health.v1.Health/Check", *oip.PROBES),
+            self.core.watchdog,
+            min(1.0, self.config.first_message_s),
+            self.config.health_reserve,
+        )
+        bounded = [health_check]
+        if self.config.reflection.enabled:
+            limits = self.config.reflection
+            bounded.append(
+                BoundedStream(
+                    REFLECTION_PREFIX,
+                    self.core.watchdog,
+                    self.core.threads,
+                    limits.max_streams,
+                    limits.idle_s,
+                    limits.lifetime_s,
+                )
+            )
+        tokens = self.config.tokens()
+        if not tokens:
+            if self.config.auth_configured():  # the config validator refuses this first
+                raise ConfigError("authentication is configured but no token was found")
+            return bounded
+        refused = self.metrics.responses
+        auth = TokenAuthInterceptor(
+            tokens, lambda m: refused.labels(m, "UNAUTHENTICATED").inc(), oip.OPEN_METHODS
+        )
+        # Authentication first: a refused call holds no reflection slot.
+        return [health_check, auth, *bounded[1:]]
 
-
-def raise_open_files_limit() -> tuple[int, int]:
-    """Raise this process's soft limit on open files to its hard limit and return (soft,
-    hard) as they are then. Every connection, finished or half-open, holds a descriptor;
-    the common soft default of 1024 is reached by a thousand half-sent handshakes, after
-    which even a health check cannot be accepted. The hard limit is the operator's (ulimit
-    -Hn, a container's nofile): this never goes past it."""
-    try:
-        import resource
-    except ImportError:  # not on this platform (Windows): nothing to raise
-        return (-1, -1)
-    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    if hard == resource.RLIM_INFINITY or soft < hard:
-        target = hard if hard != resource.RLIM_INFINITY else max(soft, 1 << 20)
+    def _bind(self, address: str) -> int:
+        tls = self.config.tls
         try:
-            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
-        except (ValueError, OSError) as err:
-            log.warning("cannot raise the open-files limit from %d to %d: %s", soft, target, err)
-    return resource.getrlimit(resource.RLIMIT_NOFILE)
+            if tls is None:
+                port = self.server.add_insecure_port(address)
+            else:
+                creds = grpc.ssl_server_credentials(
+                    [(tls.key.read_bytes(), tls.cert.read_bytes())],
+                    root_certificates=tls.client_ca.read_bytes() if tls.client_ca else None,
+                    require_client_auth=tls.client_ca is not None,
+                )
+                port = self.server.add_secure_port(address, creds)
+        except RuntimeError:  # grpcio: "Failed to bind to address ..."
+            port = 0
+        if port == 0:
+            self.close()
+            raise AddressInUse(
+                f"cannot bind {address}: address in use (or not an address of this host); "
+                "choose another --port or stop the server that holds it"
+            )
+        return port
 
+    @property
+    def target(self) -> str:
+        host = self.config.host if self.config.host not in ("0.0.0.0", "[::]") else "127.0.0.1"
+        return f"{host}:{self.port}"
 
-def serve(config: ServerConfig, ready_file: Path | None = None) -> None:
-    """``config.threads``: the runtime's intra-op threads, 1 by default: at batch 1 a second
-    thread gains little, and when a simulator or another process shares the cores, spinning
-    threads are many times slower (README)."""
-    return_large_buffers()
-    soft, _ = raise_open_files_limit()
-    log.info("open files: at most %d", soft)
-    server = PolicyServer(load_models(config), config).start()
-    for name, handle in server.models.items():
-        components = "+".join(handle.engine.config.components().values())
-        log.info("model %s: %s runtime, %s", name, handle.engine.runtime.name, components)
-    names = ", ".join(f"{n} ({h.engine.runtime.name})" for n, h in server.models.items())
-    scheme = "tls" if config.tls else "insecure"
-    print(f"xil serve: {names} listening on {config.host}:{server.port} ({scheme})", flush=True)
-    if server.openpi is not None:
-        from xil_server.doors.openpi import ANNOUNCEMENT
+    def start(self) -> PolicyServer:
+        """Start, warm every model up, then report SERVING (per model, then overall)."""
+        for service in ("", SERVICE_NAME, *map(model_health_name, self.models)):
+            self.health.set(service, health_pb2.HealthCheckResponse.NOT_SERVING)
+        self.server.start()
+        try:
+            if self.openpi is not None:
+                self.openpi.start()
+            for name, handle in self.models.items():
+                handle.warm_up()
+                self.health.set(model_health_name(name), health_pb2.HealthCheckResponse.SERVING)
+        except BaseException:
+            self.stop()
+            raise
+        self.health.set("", health_pb2.HealthCheckResponse.SERVING)
+        self.health.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
+        if self.openpi is not None:
+            self.openpi.ready = True
+        if self.config.metrics_port is not None:
+            self.metrics_port = self.metrics.serve_http(
+                self.config.metrics_port, self.config.metrics_host
+            )
+        return self
 
-        print(f"{ANNOUNCEMENT}{server.openpi.url}", flush=True)
-    if server.metrics_port is not None:
-        print(f"xil serve: metrics on http://{config.metrics_host}:{server.metrics_port}/metrics")
-    if ready_file is not None:
-        Path(ready_file).write_text(f"{server.port}\n")
+    def drain(self, grace_s: float | None = None) -> bool:
+        """NOT_SERVING, refuse new work (UNAVAILABLE), let in-flight requests and open
+        sessions finish within the grace period, then cancel whatever is still open and
+        stop: the drain ends within the grace period plus about a second, whatever clients
+        do. Health checks are answered all along, so a load balancer sees NOT_SERVING.
+        Returns whether everything finished."""
+        self.core.drain()
+        self.health.enter_graceful_shutdown()  # every service reports NOT_SERVING
+        grace = self.config.drain_s if grace_s is None else grace_s
+        finished = self.core.wait_idle(grace)
+        if not finished:
+            self.sessions.cancel_all()
+            self.core.watchdog.cancel_all()
+        if self.openpi is not None:  # replies on their way go out, then every connection closes
+            self.openpi.drain(min(grace, 1.0))
+        # Handlers have returned (or were cancelled), but gRPC may still be sending their
+        # responses: a short grace lets those complete; then every call is cancelled.
+        self.server.stop(0.5).wait(timeout=1.0)
+        self.close()
+        return finished
 
-    stop = threading.Event()
+    def stop(self) -> None:
+        self.server.stop(0).wait(timeout=1.0)
+        self.close()
 
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("signal %d: draining", signum)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    # Wait in short slices: the kernel may deliver SIGTERM to any thread (gRPC's and ours
-    # included), and Python runs its handler only when the main thread wakes up; a wait
-    # without a timeout could sleep through the signal.
-    next_trim = time.monotonic() + TRIM_EVERY_S
-    while not stop.wait(0.2):
-        if time.monotonic() >= next_trim:
-            malloc_trim()
-            next_trim = time.monotonic() + TRIM_EVERY_S
-    print(f"xil serve: draining (up to {config.drain_s:g} s for in-flight requests)", flush=True)
-    finished = server.drain()
-    left = "" if finished else " (grace period over: open work was cancelled)"
-    print(f"xil serve: stopped{left}", flush=True)
-    exit_promptly()
-
-
-def exit_promptly(wait_s: float = 1.0) -> None:
-    """Exit now even if a thread is still stuck in a call that gRPC failed to end: Python
-    joins non-daemon threads (gRPC's pool) at exit, and one stuck call would keep the process
-    up after the drain. Every call was cancelled by then, so nothing is lost."""
-    deadline = time.monotonic() + wait_s
-    for thread in threading.enumerate():
-        if thread is not threading.main_thread() and not thread.daemon:
-            thread.join(timeout=max(0.0, deadline - time.monotonic()))
-    stuck = [t.name for t in threading.enumerate() if t.is_alive() and not t.daemon]
-    if len(stuck) > 1:  # the main thread is always there
-        log.warning("exiting with %d threads still in calls", len(stuck) - 1)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(0)
+    def close(self) -> None:
+        self.executor.shutdown(wait=False, cancel_futures=True)  # idle RPC threads end
+        if self.openpi is not None:
+            self.openpi.close()
+        self.sessions.shutdown()
+        self.oip.close()
+        for handle in self.models.values():
+            handle.batcher.close()

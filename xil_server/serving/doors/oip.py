@@ -1,6 +1,6 @@
 """The Open Inference Protocol door (KServe v2 / Triton gRPC): ``inference.GRPCInferenceService``
 served on the gRPC port itself, beside ``xil.v1.PolicyService``, over the same inference core
-(:meth:`PolicyServicer.infer`: checks, limits, drain, batching, metrics). docs/wire.md has the
+(:meth:`InferenceCore.infer`: checks, limits, drain, batching, metrics). docs/wire.md has the
 user's view; the wire layout below is what ``tritonclient.grpc`` sends and reads.
 
 * Inputs: one per observation key, batch-first: ``[B, *frame]`` for a model with an
@@ -13,7 +13,7 @@ user's view; the wire layout below is what ``tritonclient.grpc`` sends and reads
   ``seed + i``, so a one-row request equals ``Predict`` with that seed), ``instruction``
   (string); Triton's ``timeout`` (microseconds) bounds the request like a deadline and
   ``priority`` is accepted and ignored (one queue per model). Anything else is refused.
-* Each row is one :meth:`PolicyServicer.infer` call; rows of one request run concurrently
+* Each row is one :meth:`InferenceCore.infer` call; rows of one request run concurrently
   (threads of this door's pool) so they batch in the model's batcher.
 * ServerLive, ServerReady and ModelReady read the standard health service, so both always
   agree (per model, and NOT_SERVING / not ready while draining). ServerLive and ServerReady
@@ -39,11 +39,11 @@ from xil import tensors
 from xil.inference import open_inference_grpc_pb2 as oip
 from xil_server import __version__
 from xil_server.serving.calls import Methods, raw_handlers
-from xil_server.serving.service import (
+from xil_server.serving.core import (
     Answer,
     Caller,
+    InferenceCore,
     ModelHandle,
-    PolicyServicer,
     model_health_name,
     request_limit,
 )
@@ -325,7 +325,7 @@ def check_outputs(request: oip.ModelInferRequest) -> None:
 # --------------------------------------------------------------------------- the door
 
 
-def health_status(servicer: health.HealthServicer, service: str) -> int | None:
+def health_status(core: health.HealthServicer, service: str) -> int | None:
     """What the health service answers for ``service`` (None: unknown to it), read through
     its public Check, so the two services cannot disagree."""
 
@@ -336,7 +336,7 @@ def health_status(servicer: health.HealthServicer, service: str) -> int | None:
             self.unknown = code == grpc.StatusCode.NOT_FOUND
 
     context = _Context()
-    reply = servicer.Check(health_pb2.HealthCheckRequest(service=service), context)
+    reply = core.Check(health_pb2.HealthCheckRequest(service=service), context)
     return None if context.unknown else int(reply.status)
 
 
@@ -345,17 +345,17 @@ SERVING = health_pb2.HealthCheckResponse.SERVING
 
 class OpenInferenceDoor:
     """The six methods. ServerMetadata, ModelMetadata and ModelInfer go through
-    :meth:`PolicyServicer.unary` (the thread limit, the first-message watchdog, the size limit
+    :meth:`InferenceCore.unary` (the thread limit, the first-message watchdog, the size limit
     before parsing, outcome metrics); the three probes are plain unary handlers that the
     server's BoundedUnary interceptor bounds like health checks (see :data:`PROBES`)."""
 
-    def __init__(self, servicer: PolicyServicer, health_servicer: health.HealthServicer) -> None:
-        self.servicer = servicer
+    def __init__(self, core: InferenceCore, health_servicer: health.HealthServicer) -> None:
+        self.core = core
         self.health = health_servicer
-        config = servicer.config
+        config = core.config
         self.max_rows = config.batching.max_batch_size
         self.max_elements = config.max_tensor_elements
-        self.infer_limit = request_limit(servicer.models.values(), self.max_rows)
+        self.infer_limit = request_limit(core.models.values(), self.max_rows)
         # Rows 1.. of a request (row 0 runs in the call's own thread); shared by all calls.
         self.pool = futures.ThreadPoolExecutor(self.max_rows, thread_name_prefix="oip-row")
 
@@ -363,7 +363,7 @@ class OpenInferenceDoor:
         def serialize(message: Any) -> bytes:
             return bytes(message.SerializeToString())
 
-        unary = self.servicer.unary
+        unary = self.core.unary
         methods: Methods = {
             "ServerMetadata": (unary("ServerMetadata", oip.ServerMetadataRequest, self.server_metadata), serialize),
             "ModelMetadata": (unary("ModelMetadata", oip.ModelMetadataRequest, self.model_metadata), serialize),
@@ -393,9 +393,9 @@ class OpenInferenceDoor:
             raise RequestError(
                 grpc.StatusCode.NOT_FOUND,
                 f"no model named: the Open Inference Protocol names one; served: "
-                f"{', '.join(sorted(self.servicer.models))}",
+                f"{', '.join(sorted(self.core.models))}",
             )
-        handle = self.servicer.model(name)
+        handle = self.core.model(name)
         if version and version != handle.info.version:
             raise RequestError(
                 grpc.StatusCode.NOT_FOUND,
@@ -502,22 +502,20 @@ class OpenInferenceDoor:
         caller: Caller,
         opts: Options,
     ) -> list[Answer]:
-        """Row i through :meth:`PolicyServicer.infer` (seed + i); rows 1.. in the pool, so
+        """Row i through :meth:`InferenceCore.infer` (seed + i); rows 1.. in the pool, so
         the rows of one request queue together and batch. The first refused row (in row
         order) refuses the request, its message prefixed with the row when B > 1."""
 
         def row(i: int) -> Answer:
             seed = None if opts.seed is None else opts.seed + i
             observations = {name: array[i] for name, array in inputs.items()}
-            return self.servicer.infer(
-                model, observations, caller, opts.steps, seed, opts.instruction
-            )
+            return self.core.infer(model, observations, caller, opts.steps, seed, opts.instruction)
 
         if rows == 1:
             return [row(0)]
         later = [self.pool.submit(row, i) for i in range(1, rows)]
         outcomes: list[Answer | RequestError] = []
-        internal = functools.partial(self.servicer._internal, "ModelInfer")
+        internal = functools.partial(self.core.internal, "ModelInfer")
         for i, step in enumerate(_results(row, later, internal)):
             if isinstance(step, RequestError):
                 step = RequestError(step.code, f"row {i} of {rows}: {step.message}")

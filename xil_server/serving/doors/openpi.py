@@ -10,7 +10,7 @@ only array in it. Arrays travel in openpi's msgpack layout (:mod:`xil.msgpack_ar
 refusal is a text frame ``"CODE: message"`` (the gRPC status and message ``Predict`` would
 give) followed by close code 1011, openpi's own way; other connections are unaffected.
 
-Every request goes through :meth:`PolicyServicer.infer` on a bounded thread pool, off the
+Every request goes through :meth:`InferenceCore.infer` on a bounded thread pool, off the
 event loop: the batchers, limits, drain and metrics are the ones gRPC uses.
 
 Observations (``docs/wire.md``): the model's own keys, or openpi names through the configured
@@ -57,7 +57,7 @@ from xil.tensors import TensorError, TensorTooLarge
 from xil_server.serving.auth import accepted
 from xil_server.serving.calls import RateLimitedLog
 from xil_server.serving.config import OPENPI_REQUEST_KEYS, ConfigError, OpenpiConfig
-from xil_server.serving.service import Caller, ModelHandle, PolicyServicer
+from xil_server.serving.core import Caller, InferenceCore, ModelHandle
 from xil_server.serving.sessions import Session
 from xil_server.serving.validation import (
     MAX_ECHO_ITEMS,
@@ -210,10 +210,8 @@ class _Connection:
     """One client's state: its model, key map and observation history. :meth:`answer` runs
     on the door's thread pool, one message at a time per connection."""
 
-    def __init__(
-        self, servicer: PolicyServicer, handle: ModelHandle, key_map: dict[str, str]
-    ) -> None:
-        self.servicer = servicer
+    def __init__(self, core: InferenceCore, handle: ModelHandle, key_map: dict[str, str]) -> None:
+        self.core = core
         self.handle = handle
         self.key_map = key_map
         self.spec = handle.engine.spec
@@ -223,7 +221,7 @@ class _Connection:
         # either name) and the request keys, within the request byte limit.
         self.limits = msgpack_arrays.Limits.for_message(
             max_keys=len(self.names) + len(key_map) + len(OPENPI_REQUEST_KEYS),
-            max_bytes=servicer.request_limit,
+            max_bytes=core.request_limit,
         )
 
     def _is_frame(self, observations: dict[str, np.ndarray]) -> bool:
@@ -240,7 +238,7 @@ class _Connection:
         checked = decode_frame(
             frame,
             engine.spec,
-            self.servicer.config.max_tensor_elements,
+            self.core.config.max_tensor_elements,
             engine.normalizer.observations,
         )
         return {k: v[0] for k, v in self.history.window(checked).items()}
@@ -248,12 +246,12 @@ class _Connection:
     def answer(self, raw: bytes | str, alive: Callable[[], bool]) -> bytes:
         """One observation message -> the reply message; raises RequestError."""
         start = time.perf_counter()
-        with self.servicer.call(METHOD):
+        with self.core.call(METHOD):
             if isinstance(raw, str):
                 raise invalid("text frame: send observations as binary msgpack frames")
             try:
                 message = msgpack_arrays.unpackb(
-                    raw, self.servicer.config.max_tensor_elements, limits=self.limits
+                    raw, self.core.config.max_tensor_elements, limits=self.limits
                 )
             except TensorTooLarge as err:
                 raise RequestError(grpc.StatusCode.RESOURCE_EXHAUSTED, str(err)) from None
@@ -266,7 +264,7 @@ class _Connection:
             observations = request.observations
             if frame:  # (T, *frame) per key from the connection's history and this frame
                 observations = self._window(observations)
-            answer = self.servicer.infer(
+            answer = self.core.infer(
                 self.handle.name,
                 observations,
                 Caller(None, alive),
@@ -336,13 +334,13 @@ class OpenpiDoor:
 
     def __init__(
         self,
-        servicer: PolicyServicer,
+        core: InferenceCore,
         config: OpenpiConfig,
         host: str,
         tokens: frozenset[str],
         tls: ssl.SSLContext | None = None,
     ) -> None:
-        self.servicer = servicer
+        self.core = core
         self.config = config
         self.host = (config.host or host).strip("[]")  # asyncio takes "::", not "[::]"
         self.tokens = tokens
@@ -351,7 +349,7 @@ class OpenpiDoor:
         self.handshakes = _Handshakes(config.max_handshakes, self.refusals)
         # The first observation comes as soon as gRPC's first message must (one bound for
         # every door), unless the operator gives this door its own.
-        self.first_observation_s = config.first_observation_s or servicer.config.first_message_s
+        self.first_observation_s = config.first_observation_s or core.config.first_message_s
         self.ready = False  # set once every model has warmed up
         self.port: int | None = None
         self._pool = futures.ThreadPoolExecutor(config.max_connections, thread_name_prefix="openpi")
@@ -395,9 +393,9 @@ class OpenpiDoor:
             process_request=self._process_request,
             # Nothing larger than the largest request any served model takes is read;
             # websockets closes such a connection with 1009 (message too big).
-            max_size=self.servicer.request_limit,
+            max_size=self.core.request_limit,
             max_queue=2,  # a client has one request in flight: two frames bound its memory
-            open_timeout=self.servicer.config.first_message_s,  # TLS and HTTP handshakes
+            open_timeout=self.core.config.first_message_s,  # TLS and HTTP handshakes
             close_timeout=CLOSE_TIMEOUT_S,
             # Browsers always send Origin, robots and openpi-client never do: a web page the
             # operator did not list cannot drive the policy (HTTP 403 at the handshake).
@@ -414,7 +412,7 @@ class OpenpiDoor:
 
     def _status(self) -> str | None:
         """Why no new work is taken now, or None."""
-        if self.servicer.draining.is_set():
+        if self.core.draining:
             return "the server is draining: retry elsewhere"
         if not self.ready:
             return "the server is starting: its models are warming up"
@@ -425,7 +423,7 @@ class OpenpiDoor:
             http.HTTPStatus.UNAUTHORIZED: "UNAUTHENTICATED",
             http.HTTPStatus.BAD_REQUEST: "INVALID_ARGUMENT",
         }.get(code, "UNAVAILABLE")
-        self.servicer.metrics.responses.labels(METHOD, grpc_code).inc()
+        self.core.count(METHOD, grpc_code)
         return connection.respond(code, text + "\n")
 
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
@@ -463,8 +461,8 @@ class OpenpiDoor:
             if scheme not in ("Api-Key", "Bearer") or not accepted(key, self.tokens):
                 return self._refuse(connection, http.HTTPStatus.UNAUTHORIZED, "invalid API key")
         name = path.strip("/")
-        if name and name not in self.servicer.models:
-            served = ", ".join(sorted(self.servicer.models))
+        if name and name not in self.core.models:
+            served = ", ".join(sorted(self.core.models))
             return connection.respond(
                 http.HTTPStatus.NOT_FOUND,
                 f"model {echo(name)} is not served; connect to / or to one of: {served}\n",
@@ -488,11 +486,11 @@ class OpenpiDoor:
                 await ws.close(CloseCode.TRY_AGAIN_LATER, f"too many connections (at most {limit})")
                 return
             path = _path(ws.request.path if ws.request is not None else "/")
-            handle = self.servicer.model(path.strip("/"))  # _process_request checked the name
+            handle = self.core.model(path.strip("/"))  # _process_request checked the name
             names = tuple(o.name for o in handle.engine.spec.observations)
             key_map = key_map_for(self.config.key_map, names)
             await ws.send(msgpack_arrays.packb(policy_metadata(handle, key_map)))
-            await self._serve_connection(ws, _Connection(self.servicer, handle, key_map))
+            await self._serve_connection(ws, _Connection(self.core, handle, key_map))
         except ConnectionClosed:
             pass
         finally:
@@ -523,7 +521,7 @@ class OpenpiDoor:
             except asyncio.TimeoutError:
                 await ws.close(CloseCode.GOING_AWAY, why)
                 return
-            if self.servicer.draining.is_set():
+            if self.core.draining:
                 await ws.close(CloseCode.GOING_AWAY, "the server is draining: reconnect elsewhere")
                 return
             self._busy += 1
@@ -545,7 +543,7 @@ class OpenpiDoor:
     # ------------------------------------------------------------------ drain and close
 
     def drain(self, grace_s: float) -> None:
-        """After the servicer stopped taking work: let replies on their way go out (within
+        """After the core stopped taking work: let replies on their way go out (within
         ``grace_s``), then close every connection with 1001 (going away)."""
         if self._server is None:
             return

@@ -1,1 +1,0 @@
-"""Doors other than xil.v1 into the same inference core (PolicyServicer.infer)."""
