@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from clients.sim.rendering import gl_unavailable_reason
-from tests.conftest import tiny_config, write_model
+from tests.conftest import require_env, tiny_config, write_model
 from xil_server.config import (
     ObservationSpec,
     PolicySpec,
@@ -27,11 +27,7 @@ from xil_server.serving.process import spawn_server
 
 ROOT = Path(__file__).resolve().parents[1]
 LIBERO_VENV = ROOT / ".venv-libero"
-if not (LIBERO_VENV / ".installed").exists():
-    pytest.skip(
-        f"{LIBERO_VENV} is not built: `make libero` builds it (`make test` does first)",
-        allow_module_level=True,
-    )
+require_env(LIBERO_VENV, "libero")  # skipped without it; under CI=true, a failure
 
 # libero_object task 0; a task_embedding model refuses any other instruction, or none.
 INSTRUCTION = "pick up the alphabet soup and place it in the basket"

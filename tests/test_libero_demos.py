@@ -30,8 +30,6 @@ from training.dataset import DemoDataset
 
 ROOT = Path(__file__).resolve().parents[1]
 LIBERO_PYTHON = ROOT / ".venv-libero" / "bin" / "python"
-_NO_VENV = not (ROOT / ".venv-libero" / ".installed").exists()
-_VENV_REASON = f"{ROOT / '.venv-libero'} is not built: `make libero` builds it"
 _GL_REASON = gl_unavailable_reason()
 INSTRUCTION = "pick up the alphabet soup and place it in the basket"
 
@@ -78,7 +76,7 @@ def _reference(suite: str, task: int, seed: int, tmp_path: Path) -> Any:
     return np.load(out)
 
 
-@pytest.mark.skipif(_NO_VENV, reason=_VENV_REASON)
+@pytest.mark.requires_env(ROOT / ".venv-libero", "libero")
 @pytest.mark.skipif(_GL_REASON is not None, reason=_GL_REASON or "")
 def test_demo_from_a_seeded_state_in_libero_schema(tmp_path: Path) -> None:
     out = tmp_path / "demos.hdf5"
@@ -133,7 +131,7 @@ def test_demo_from_a_seeded_state_in_libero_schema(tmp_path: Path) -> None:
 SPATIAL = "pick up the black bowl in the top drawer of the wooden cabinet and place it on the plate"
 
 
-@pytest.mark.skipif(_NO_VENV, reason=_VENV_REASON)
+@pytest.mark.requires_env(ROOT / ".venv-libero", "libero")
 def test_spatial_demo_takes_the_bowl_from_the_drawer_to_the_plate(tmp_path: Path) -> None:
     """LIBERO's own success check ended the episode (reward 1 on its last step), and the
     recorded observations agree: the bowl rose out of the drawer above the cabinet's top
@@ -179,7 +177,7 @@ def test_spatial_demo_takes_the_bowl_from_the_drawer_to_the_plate(tmp_path: Path
 PERTURB = "sigma=0.2,push_prob=0.05,push_steps=5,push_scale=0.5,seed=3"
 
 
-@pytest.mark.skipif(_NO_VENV, reason=_VENV_REASON)
+@pytest.mark.requires_env(ROOT / ".venv-libero", "libero")
 def test_perturbed_demo_executes_the_perturbation_and_records_the_expert(
     tmp_path: Path,
 ) -> None:

@@ -20,7 +20,8 @@ import h5py
 import numpy as np
 import pytest
 
-from tests.test_libero_demos import _NO_VENV, _VENV_REASON, ROOT
+from tests.conftest import require_env
+from tests.test_libero_demos import ROOT
 from training.dataset import DemoDataset
 from training.merge import MergeError, merge_demos
 
@@ -37,8 +38,7 @@ def _xil_demos(out: Path, *args: str) -> Path:
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    if _NO_VENV:
-        pytest.skip(_VENV_REASON)
+    require_env(ROOT / ".venv-libero", "libero")
     root = tmp_path_factory.mktemp("merge")
     suite = ("--suite", "libero_object", "--episodes-per-task", "1", "--state-only")
     return {
