@@ -1,7 +1,7 @@
 """``clients.libero.grasp_miss``'s parts that need no LIBERO: which slot holds the target
 (one of its kind, or the one nearest its init position among several), and the per-task
 table of misses (the recordings it reads are checked by ``clients.recording``; a real run is
-in docs/libero.md)."""
+in results/libero_runs.md)."""
 
 from __future__ import annotations
 

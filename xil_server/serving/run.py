@@ -94,7 +94,7 @@ def raise_open_files_limit() -> tuple[int, int]:
 def serve(config: ServerConfig, ready_file: Path | None = None) -> None:
     """``config.threads``: the runtime's intra-op threads, 1 by default: at batch 1 a second
     thread gains little, and when a simulator or another process shares the cores, spinning
-    threads are many times slower (README)."""
+    threads are many times slower (docs/operations.md, "Threads")."""
     return_large_buffers()
     soft, _ = raise_open_files_limit()
     log.info("open files: at most %d", soft)
