@@ -44,6 +44,18 @@ def _cell(row: dict[str, Any]) -> str:
     return f"{100 * row['success_rate']:.1f} % ({row['successes']}/{row['episodes']})"
 
 
+def portable(command: str) -> str:
+    """``command`` as a clone can read it: an absolute path outside this repository (where a
+    run kept its recordings or scratch reports on one machine) becomes ``DIR/<name>``."""
+    root = Path(__file__).resolve().parents[1]
+    words = []
+    for word in command.split(" "):
+        if word.startswith("/") and not Path(word).resolve().is_relative_to(root):
+            word = f"DIR/{Path(word).name}"
+        words.append(word)
+    return " ".join(words)
+
+
 def _source(label: str, path: Path, report: dict[str, Any], base: Path) -> str:
     model = report.get("model") or {}
     if "expert" in report:
@@ -56,7 +68,7 @@ def _source(label: str, path: Path, report: dict[str, Any], base: Path) -> str:
     commit = str(report.get("git_commit", "?"))[:12]
     return (
         f"- **{label}**: [{path.name}]({os.path.relpath(path, base)}), {what}, {report['episodes']} episodes, "
-        f"commit `{commit}`:\n  `{report['command']}`"
+        f"commit `{commit}`:\n  `{portable(report['command'])}`"
     )
 
 
