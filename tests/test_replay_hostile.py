@@ -19,6 +19,7 @@ from clients import recording
 from clients.client import Chunk
 from clients.sim.evaluate import EvalConfig
 from clients.sim.runner import Episode
+from tests.test_recording import _messages, _write
 from xil import msgpack_arrays
 from xil.v1 import policy_pb2 as pb
 from xil_cli import replay
@@ -57,16 +58,6 @@ def write_recording(path: Path) -> Path:
             for action in actions:
                 recorder.executed(action.astype(np.float64))
         recorder.finish(False, FRAMES * CHUNK)
-    return path
-
-
-def _messages(path: Path) -> list[Any]:
-    with path.open("rb") as f:
-        return list(msgpack_arrays.unpack_stream(f))
-
-
-def _write(path: Path, messages: list[Any]) -> Path:
-    path.write_bytes(b"".join(msgpack_arrays.packb(m) for m in messages))
     return path
 
 
