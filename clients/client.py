@@ -10,6 +10,15 @@ stream reconnects, tells the server where the episode stands (``start_frame_inde
 replays its last ``obs_history`` frames and continues the episode: a seeded episode draws the
 same noise as if the stream had never broken.
 
+Replicas (docs/scaling.md): given several servers (``host1:50051,host2:50051`` or a list) or
+a target naming a gRPC resolver (``dns:///name:50051``, ``ipv4:10.0.0.1:50051,...``), the
+client's one channel balances with gRPC's ``round_robin`` policy: each call, and each new
+stream, goes to the next replica that is connected. A stream stays on its replica, so a
+session does; when that replica goes away, the session's reconnect lands on another one and
+replays its history there, and a unary call's retry (the same request, the same seed) is
+picked onto another one too: a seeded episode gets the chunks the lost replica would have
+sent.
+
 Needs grpcio + numpy only.
 """
 
@@ -17,10 +26,11 @@ from __future__ import annotations
 
 import json
 import queue
+import socket
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Mapping, MutableMapping
+from collections.abc import Callable, Mapping, MutableMapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,23 +45,96 @@ from xil.v1 import policy_pb2_grpc as pb_grpc
 MAX_MESSAGE_BYTES = 64 << 20
 
 # gRPC's retry policy for every PolicyService method: UNAVAILABLE only (the request was not
-# processed), 5 attempts, 0.1 s .. 2 s exponential backoff with jitter.
-RETRY_SERVICE_CONFIG = json.dumps(
+# processed), 5 attempts, 0.1 s .. 2 s exponential backoff with jitter. Each attempt is picked
+# anew, so with replicas a retry goes to another connected one.
+METHOD_CONFIG: list[dict[str, Any]] = [
     {
-        "methodConfig": [
-            {
-                "name": [{"service": "xil.v1.PolicyService"}],
-                "retryPolicy": {
-                    "maxAttempts": 5,
-                    "initialBackoff": "0.1s",
-                    "maxBackoff": "2s",
-                    "backoffMultiplier": 2,
-                    "retryableStatusCodes": ["UNAVAILABLE"],
-                },
-            }
-        ]
+        "name": [{"service": "xil.v1.PolicyService"}],
+        "retryPolicy": {
+            "maxAttempts": 5,
+            "initialBackoff": "0.1s",
+            "maxBackoff": "2s",
+            "backoffMultiplier": 2,
+            "retryableStatusCodes": ["UNAVAILABLE"],
+        },
     }
-)
+]
+
+# Targets that name one of gRPC's resolvers: given to gRPC as they are. (A target without
+# one, such as host:port, gRPC resolves through DNS.)
+RESOLVER_SCHEMES = ("dns:", "ipv4:", "ipv6:", "unix:", "unix-abstract:", "vsock:", "xds:")
+
+
+def service_config(balanced: bool) -> str:
+    """The channel's service config: the retry policy, and with ``balanced`` gRPC's
+    ``round_robin`` over every address of the target (the default, ``pick_first``, sends
+    everything to the first address that connects)."""
+    config: dict[str, Any] = {"methodConfig": METHOD_CONFIG}
+    if balanced:
+        config["loadBalancingConfig"] = [{"round_robin": {}}]
+    return json.dumps(config)
+
+
+@dataclass(frozen=True)
+class Target:
+    """What a :class:`PolicyClient`'s channel connects to: gRPC's ``target``, whether its
+    addresses are balanced round-robin, and the authority (the name TLS checks) of a list."""
+
+    target: str
+    balanced: bool
+    authority: str | None = None
+
+
+def resolve_target(server: str | Sequence[str]) -> Target:
+    """``server``: one ``host:port`` (gRPC resolves it, as for one server: no balancing); a
+    target naming a resolver (``dns:///name:port``, ``ipv4:a:port,b:port``): balanced over
+    every address the resolver returns, re-resolved when connections end; several
+    ``host:port`` (comma-separated, or a sequence): each resolved here, once, and balanced over
+    all their addresses (gRPC's ``ipv4:``/``ipv6:`` targets list addresses, not names). A
+    name whose addresses change (a Kubernetes headless Service) belongs in ``dns:///``."""
+    parts = [server] if isinstance(server, str) else list(server)
+    if len(parts) == 1 and parts[0].strip().startswith(RESOLVER_SCHEMES):
+        return Target(parts[0].strip(), balanced=True)
+    entries = [e.strip() for part in parts for e in part.split(",") if e.strip()]
+    if not entries:
+        raise ValueError(f"no server given ({server!r}): expected HOST:PORT[,HOST:PORT...]")
+    schemed = [e for e in entries if e.startswith(RESOLVER_SCHEMES)]
+    if len(entries) == 1 or schemed:
+        if schemed:
+            raise ValueError(
+                f"server {schemed[0]!r} in a list: a list takes HOST:PORT entries; a "
+                "dns:/// or ipv4: target is balanced by itself, give it alone"
+            )
+        return Target(entries[0], balanced=False)
+    resolved = [_addresses(entry) for entry in entries]
+    for family, index in (("ipv4", 0), ("ipv6", 1)):
+        if all(addresses[index] for addresses in resolved):
+            unique = dict.fromkeys(a for addresses in resolved for a in addresses[index])
+            return Target(f"{family}:{','.join(unique)}", balanced=True, authority=entries[0])
+    found = "; ".join(
+        f"{entry}: {', '.join(v4 + v6)}" for entry, (v4, v6) in zip(entries, resolved, strict=True)
+    )
+    raise ValueError(
+        f"servers {','.join(entries)}: no address family all of them resolve to ({found}); "
+        "give addresses of one family (IPv4 or IPv6)"
+    )
+
+
+def _addresses(entry: str) -> tuple[list[str], list[str]]:
+    """The IPv4 and the IPv6 addresses (with the port, as gRPC's targets write them) that
+    ``entry`` (HOST:PORT, [IPV6]:PORT) resolves to."""
+    host, sep, port = entry.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"server {entry!r}: expected HOST:PORT (e.g. 10.0.0.7:50051)")
+    try:
+        infos = socket.getaddrinfo(host, int(port), type=socket.SOCK_STREAM)
+    except socket.gaierror as err:
+        raise ValueError(f"server {entry!r}: {host!r} does not resolve ({err.strerror})") from None
+    v4 = [f"{info[4][0]}:{port}" for info in infos if info[0] == socket.AF_INET]
+    v6 = [f"[{info[4][0]}]:{port}" for info in infos if info[0] == socket.AF_INET6]
+    return v4, v6
 
 
 class PolicyError(RuntimeError):
@@ -64,6 +147,12 @@ class PolicyError(RuntimeError):
 
 
 _CODES = {c.value[0]: c for c in grpc.StatusCode}
+
+# How a session's stream ends when its server goes and the episode can go on elsewhere: the
+# connection is lost (UNAVAILABLE: killed, restarted, a connection past the server's maximum
+# age), or the server cancels the call (CANCELLED: a drain whose grace period ran out, a
+# stop). The client's own cancel (a response past its timeout) is DEADLINE_EXCEEDED.
+STREAM_LOST = frozenset({grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED})
 
 
 @dataclass
@@ -121,12 +210,16 @@ def _error(err: grpc.RpcError) -> PolicyError:
 
 
 class PolicyClient:
-    """``tls_ca``: PEM CA that signed the server's certificate (enables TLS);
-    ``tls_cert``/``tls_key``: client certificate for mutual TLS; ``token``: bearer token."""
+    """``target``: ``host:port``; several replicas as ``host1:port,host2:port`` or a sequence;
+    or a gRPC target such as ``dns:///name:port`` (:func:`resolve_target`; replicas are
+    balanced round-robin, docs/scaling.md). ``tls_ca``: PEM CA that signed the server's
+    certificate (enables TLS); ``tls_cert``/``tls_key``: client certificate for mutual TLS;
+    ``tls_server_name``: the name the certificate must carry (default: the target's host, a
+    list's first); ``token``: bearer token."""
 
     def __init__(
         self,
-        target: str,
+        target: str | Sequence[str],
         model: str = "",
         timeout_s: float = 30.0,
         token: str | None = None,
@@ -135,7 +228,8 @@ class PolicyClient:
         tls_key: Path | None = None,
         tls_server_name: str | None = None,
     ) -> None:
-        self.target = target
+        self.target = target if isinstance(target, str) else ",".join(target)
+        self.resolved = resolved = resolve_target(target)
         self.model = model
         self.timeout_s = timeout_s
         self.metadata: tuple[tuple[str, str], ...] = (
@@ -145,10 +239,12 @@ class PolicyClient:
             ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
             ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
             ("grpc.enable_retries", 1),
-            ("grpc.service_config", RETRY_SERVICE_CONFIG),
+            ("grpc.service_config", service_config(resolved.balanced)),
         ]
+        if resolved.authority is not None:
+            options.append(("grpc.default_authority", resolved.authority))
         if tls_ca is None:
-            self.channel = grpc.insecure_channel(target, options=options)
+            self.channel = grpc.insecure_channel(resolved.target, options=options)
         else:
             if tls_server_name:
                 options.append(("grpc.ssl_target_name_override", tls_server_name))
@@ -157,7 +253,7 @@ class PolicyClient:
                 private_key=Path(tls_key).read_bytes() if tls_key else None,
                 certificate_chain=Path(tls_cert).read_bytes() if tls_cert else None,
             )
-            self.channel = grpc.secure_channel(target, creds, options=options)
+            self.channel = grpc.secure_channel(resolved.target, creds, options=options)
         self.stub = pb_grpc.PolicyServiceStub(self.channel)
         self._info: pb.PolicyInfo | None = None
         self._declared: tuple[tuple[str, np.dtype, tuple[int, ...]], ...] | None = None
@@ -267,9 +363,11 @@ class PolicyClient:
 class Session:
     """One robot session over ``StreamActions``: the server keeps the observation history.
 
-    If the stream breaks (server restarted, connection lost), the next call reconnects (up to
-    ``reconnects`` times, each waiting for the server up to the client's timeout), sends the
-    reset again and replays the last ``obs_history`` frames, then continues the episode.
+    If the stream breaks (server restarted or drained, replica gone, connection lost or past
+    the server's maximum age: :data:`STREAM_LOST`), the next call reconnects (up to
+    ``reconnects`` times, each waiting for a server up to the client's timeout; with replicas,
+    on whichever the channel picks), sends the reset again and replays the last
+    ``obs_history`` frames, then continues the episode.
     """
 
     def __init__(
@@ -359,7 +457,7 @@ class Session:
                     before_send()
                     return self._send(request)
                 except grpc.RpcError as err:
-                    if err.code() != grpc.StatusCode.UNAVAILABLE or attempt == self.reconnects:
+                    if err.code() not in STREAM_LOST or attempt == self.reconnects:
                         raise _error(err) from None
                 self._reconnect()
         raise AssertionError("unreachable")
@@ -380,7 +478,7 @@ class Session:
                 self.close()
                 raise
             except grpc.RpcError as err:
-                if err.code() != grpc.StatusCode.UNAVAILABLE or time.monotonic() > deadline:
+                if err.code() not in STREAM_LOST or time.monotonic() > deadline:
                     raise _error(err) from None
                 time.sleep(0.2)
 

@@ -35,6 +35,8 @@ class RunOptions:
     """What every evaluation sets, whichever simulator: the server and model, how chunks
     execute, the workers, and how to reach a secured server."""
 
+    # HOST:PORT; replicas as HOST:PORT,HOST:PORT or dns:///NAME:PORT (PolicyClient balances
+    # them and moves a session whose replica dies to another one: docs/scaling.md).
     server: str = "127.0.0.1:50051"
     model: str = ""
     denoising_steps: int | None = None

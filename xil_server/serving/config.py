@@ -235,6 +235,13 @@ class ServerConfig(Strict):
     metrics_port: int | None = Field(None, ge=0, le=65535, description="Prometheus /metrics")
     metrics_host: str = "127.0.0.1"
     drain_s: float = Field(10.0, ge=0, description="grace period for in-flight work on SIGTERM")
+    max_connection_age_s: float | None = Field(
+        300.0,
+        gt=0,
+        description="a client connection is sent a GOAWAY after about this long (gRPC adds "
+        "up to 10 % jitter), so clients reconnect and re-resolve a dns:/// name and new replicas "
+        "get traffic; calls still open then get drain_s to finish; None: no maximum",
+    )
     openpi: OpenpiConfig = Field(
         default_factory=OpenpiConfig, description="openpi's websocket protocol (off by default)"
     )

@@ -78,6 +78,7 @@ class PolicyServer:
                 # A TCP connection that has not finished its TLS/HTTP2 handshake in time is
                 # closed (grpc-core's default is 120 s: one file descriptor each meanwhile).
                 ("grpc.server_handshake_timeout_ms", int(config.first_message_s * 1000)),
+                *self._connection_age(config),
             ],
         )
         self.server.add_generic_rpc_handlers((self.xil_v1.handlers(), *self.oip.handlers()))
@@ -90,6 +91,20 @@ class PolicyServer:
         self.openpi = self._openpi_door()  # before _bind: a failed bind closes it
         self.port = self._bind(f"{config.host}:{config.port}")
         self.metrics_port: int | None = None
+
+    @staticmethod
+    def _connection_age(config: ServerConfig) -> list[tuple[str, int]]:
+        """A connection older than ``max_connection_age_s`` gets a GOAWAY: its client opens a
+        new one (re-resolving a dns:/// name), so replicas added behind a name get traffic.
+        gRPC balances per connection, and without this a client keeps its first connections
+        for ever. Calls still open get ``drain_s``, then are cancelled (a session
+        reconnects)."""
+        if config.max_connection_age_s is None:
+            return []
+        return [
+            ("grpc.max_connection_age_ms", max(1, round(config.max_connection_age_s * 1000))),
+            ("grpc.max_connection_age_grace_ms", round(config.drain_s * 1000)),
+        ]
 
     def _openpi_door(self) -> OpenpiDoor | None:
         """openpi's websocket protocol over the core (``openpi.port``), or None."""
