@@ -30,7 +30,9 @@ class TrainConfig(Strict):
         None, ge=1, description="train on the file's first N demos only (low-data studies)"
     )
     steps: int = Field(3000, ge=1)
-    batch_size: int = Field(256, ge=1)
+    batch_size: int = Field(
+        256, ge=1, description="the global batch: in N processes each computes batch_size / N"
+    )
     lr: float = Field(3e-4, gt=0)
     weight_decay: float = Field(0.05, ge=0)
     warmup_steps: int = Field(100, ge=0)

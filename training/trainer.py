@@ -1,6 +1,7 @@
 """One trainer for every policy: AdamW, warmup + cosine LR, EMA, JSONL metrics, periodic and
 final checkpoints, exact resume. Hooks see every step, so evaluation or other periodic work
-plugs in without a copy of the loop.
+plugs in without a copy of the loop. Over several processes (torchrun, ``xil train --nproc``)
+it trains the same model with DDP: see training.distributed.
 
 Output directory::
 
@@ -19,6 +20,7 @@ import math
 import subprocess
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,7 @@ from safetensors.torch import load_file, save_file
 
 from training.config import TrainConfig
 from training.dataset import DemoDataset
+from training.distributed import Distributed, ShardedNoise, check_distributed, rng_digest
 from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, save_checkpoint
 from xil_server.memory import M_MMAP_THRESHOLD, mallopt
 from xil_server.normalization import Normalizer
@@ -113,6 +116,22 @@ class TrainState:
 Hook = Callable[["Trainer", int, dict[str, float]], None]
 
 
+class ShardedLoss(torch.nn.Module):
+    """The policy's training loss as a module's forward, so DDP can wrap it (DDP averages
+    gradients of what its forward computed); each rank's noise is its block of the global
+    batch's (training.distributed.ShardedNoise)."""
+
+    def __init__(self, policy: Policy, dist: Distributed) -> None:
+        super().__init__()
+        self.policy, self.dist = policy, dist
+
+    def forward(
+        self, obs: dict[str, torch.Tensor], actions: torch.Tensor, texts: list[str] | None
+    ) -> torch.Tensor:
+        with ShardedNoise(self.dist.rank, self.dist.world, actions.shape[0]):
+            return self.policy.loss(obs, actions, texts)
+
+
 class Trainer:
     def __init__(
         self,
@@ -121,16 +140,25 @@ class Trainer:
         hooks: list[Hook] | None = None,
         command: str | None = None,
         device: str = "cpu",
+        dist: Distributed | None = None,
     ) -> None:
         """``command``: how the run was launched, recorded in the checkpoint's provenance.
         ``device``: cpu, cuda or cuda:N; the model, its EMA, the optimizer state and each
-        batch live there (checkpoints are written from host copies, so they load anywhere)."""
+        batch live there (checkpoints are written from host copies, so they load anywhere).
+        ``dist``: this process's rank in a run of several (``Distributed.from_env()`` under
+        torchrun; it joins the process group). Every rank builds the same trainer and calls
+        ``fit``; rank 0 alone keeps the EMA, writes the outputs and runs the hooks."""
+        self.dist = dist or Distributed()
+        check_distributed(cfg.batch_size, cfg.policy.model_dump(), self.dist.world)
+        device = self.dist.device(device)
         self.device = check_device(device, str(out))
+        self.dist.start(device)
         self.cfg = cfg
         self.out = Path(out)
         self.hooks = hooks or []
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
+        threads = cfg.threads or self.dist.threads()
+        if threads:
+            torch.set_num_threads(threads)
         keep_large_buffers()
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
@@ -152,7 +180,14 @@ class Trainer:
         )
         self.data = raw.normalized(self.normalizer)
         self.policy = Policy(cfg.policy, self.spec).to(self.device)
-        self.ema = EMA(self.policy, cfg.ema_decay)
+        self.ema: EMA | None = EMA(self.policy, cfg.ema_decay) if self.dist.is_main else None
+        # Every rank seeded alike builds the same initial weights; DDP checks that they match.
+        self.ddp: torch.nn.Module | None = None
+        if self.dist.world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.ddp = DistributedDataParallel(ShardedLoss(self.policy, self.dist), ids)
         self.optimizer = torch.optim.AdamW(
             self.policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay
         )
@@ -168,11 +203,14 @@ class Trainer:
             "parameters": self.policy.num_parameters(),
             "observation_settings": raw.settings,
         }
+        if self.dist.world > 1:
+            self.provenance["processes"] = self.dist.world
 
     # ------------------------------------------------------------------ loop
 
     def loss(self, rows: np.ndarray) -> torch.Tensor:
-        """The training loss of dataset rows ``rows`` (B,), computed on the trainer's device."""
+        """The training loss of dataset rows ``rows`` (B,), computed on the trainer's device
+        (over several processes: this rank's block of the global batch, through DDP)."""
         obs_np, act_np = self.data.batch(rows)
         obs = {k: torch.from_numpy(v).to(self.device) for k, v in obs_np.items()}
         actions = torch.from_numpy(act_np).to(self.device)
@@ -180,11 +218,16 @@ class Trainer:
         # autocast knows cpu and cuda; any other device (meta, in tests) runs without it.
         autocast = self.device.type if self.device.type in ("cpu", "cuda") else "cpu"
         with torch.autocast(autocast, dtype=torch.bfloat16, enabled=self.cfg.bf16):
+            if self.ddp is not None:
+                loss: torch.Tensor = self.ddp(obs, actions, texts)
+                return loss
             return self.policy.loss(obs, actions, texts)
 
     def train_step(self) -> dict[str, float]:
         self.policy.train()
+        # Every rank draws the whole global batch and keeps its block (training.distributed).
         rows = self.rng.integers(0, len(self.data), self.cfg.batch_size)
+        rows = self.dist.shard(rows)
         lr = lr_at(self.cfg, self.step)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
@@ -193,17 +236,24 @@ class Trainer:
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.grad_clip)
         self.optimizer.step()
-        self.ema.update(self.policy, self.step)
+        if self.ema is not None:
+            self.ema.update(self.policy, self.step)
         self.step += 1
-        return {"loss": loss.detach().item(), "lr": lr, "grad_norm": grad_norm.item()}
+        # grad_norm is the global batch's already: DDP left every rank the averaged gradients.
+        return {"loss": self.dist.mean(loss), "lr": lr, "grad_norm": grad_norm.item()}
 
     def fit(self, progress: bool = True) -> Path:
-        self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "train_config.json").write_text(self.cfg.model_dump_json(indent=2) + "\n")
-        bar = _progress(self.cfg.steps, self.step, progress)
+        """Train to ``cfg.steps``; the final model's path. Over several processes every rank
+        calls it; rank 0 writes the files and runs the hooks, the others wait at barriers."""
+        main = self.dist.is_main
+        if main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            config = self.cfg.model_dump_json(indent=2) + "\n"
+            (self.out / "train_config.json").write_text(config)
+        bar = _progress(self.cfg.steps, self.step, progress and main)
         window: list[float] = []
         start = time.perf_counter()
-        with open(self.out / "metrics.jsonl", "a") as log:
+        with open(self.out / "metrics.jsonl", "a") if main else nullcontext() as log:
             while self.step < self.cfg.steps:
                 metrics = self.train_step()
                 window.append(metrics["loss"])
@@ -217,13 +267,14 @@ class Trainer:
                         "elapsed_s": round(time.perf_counter() - start, 2),
                     }
                     window.clear()
-                    log.write(json.dumps(metrics) + "\n")
-                    log.flush()
+                    if log is not None:
+                        log.write(json.dumps(metrics) + "\n")
+                        log.flush()
                     if bar is not None:
                         bar.set_postfix(loss=f"{metrics['loss']:.4f}")
                 if self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps:
                     self.save(self.out / "checkpoints" / f"step_{self.step:06d}", resumable=True)
-                for hook in self.hooks:
+                for hook in self.hooks if main else ():
                     hook(self, self.step, metrics)
         if bar is not None:
             bar.close()
@@ -242,17 +293,24 @@ class Trainer:
         )
 
     def save(self, path: Path, resumable: bool) -> Path:
-        ema = self.ema.model.state_dict().items()
-        weights = {k: v.detach().float().cpu().numpy() for k, v in ema}
-        save_checkpoint(path, self.meta(), weights, self.normalizer)
-        if resumable:
-            self._save_state(path)
+        """Write a checkpoint (rank 0; over several processes every rank calls it, and the
+        others wait at a barrier until it is written)."""
+        # Rank 0's generator states resume every rank only if they all hold the same ones.
+        self.dist.check_lockstep(rng_digest(self.rng, self.device), self.device)
+        if self.ema is not None:
+            ema = self.ema.model.state_dict().items()
+            weights = {k: v.detach().float().cpu().numpy() for k, v in ema}
+            save_checkpoint(path, self.meta(), weights, self.normalizer)
+            if resumable:
+                self._save_state(path)
+        self.dist.barrier()
         return path
 
     def _save_state(self, path: Path) -> None:
         def host(t: torch.Tensor) -> torch.Tensor:
             return torch.as_tensor(t).detach().cpu().contiguous()
 
+        assert self.ema is not None, "rank 0 saves"
         tensors = {f"policy.{k}": host(v) for k, v in self.policy.state_dict().items()}
         tensors.update({f"ema.{k}": host(v) for k, v in self.ema.model.state_dict().items()})
         opt = self.optimizer.state_dict()
@@ -275,7 +333,8 @@ class Trainer:
         )
 
     def resume(self, path: Path) -> None:
-        """Continue exactly where a resumable checkpoint stopped."""
+        """Continue exactly where a resumable checkpoint stopped (every rank reads it: the
+        ranks' weights, optimizer and generator states are equal, so rank 0's serve all)."""
         path = Path(path)
         if not (path / STATE_TENSORS).is_file():
             raise FileNotFoundError(f"{path}: no {STATE_TENSORS}; not a resumable checkpoint")
@@ -284,9 +343,10 @@ class Trainer:
         self.policy.load_state_dict(
             {k[7:]: v for k, v in tensors.items() if k.startswith("policy.")}
         )
-        self.ema.model.load_state_dict(
-            {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
-        )
+        if self.ema is not None:
+            self.ema.model.load_state_dict(
+                {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
+            )
         per_param: dict[int, dict[str, torch.Tensor]] = {}
         for key, value in tensors.items():
             if key.startswith("optim."):

@@ -29,6 +29,7 @@ def _demos(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from training.config import load_train_config, match_note
+    from training.distributed import Distributed, check_distributed, launch, under_torchrun
     from training.trainer import Trainer, latest_checkpoint
     from xil_server.checkpoint import read_json
 
@@ -37,23 +38,35 @@ def _train(args: argparse.Namespace) -> int:
     if args.data:
         overrides.append(f"data={args.data}")
     cfg = load_train_config(raw, overrides)
-    trainer = Trainer(cfg, args.out, command=_command_line(args), device=args.device)
-    if args.resume:
-        resume = Path(args.resume)
-        if resume == Path(args.out) or (resume / "checkpoints").is_dir():
-            found = latest_checkpoint(resume)
-            if found is None:
-                raise SystemExit(f"xil train: {resume} has no checkpoints to resume from")
-            resume = found
-        trainer.resume(resume)
-        print(f"xil train: resumed from {resume} at step {trainer.step}")
-    print(
-        f"xil train: {cfg.name}: {trainer.policy.num_parameters():,} parameters"
-        f"{match_note(trainer.cfg)}, "
-        f"{len(trainer.data)} samples from {trainer.data.n_demos} demos"
-    )
-    model = trainer.fit(progress=not args.quiet)
-    print(f"xil train: final EMA model -> {model}")
+    dist = Distributed.from_env()
+    if args.nproc is not None and not under_torchrun():
+        check_distributed(cfg.batch_size, cfg.policy.model_dump(), args.nproc)
+        if args.nproc > 1:  # the same command in N processes (torchrun); they see WORLD_SIZE
+            return launch(args.nproc, "xil_cli", args.argv)
+    elif args.nproc is not None and args.nproc != dist.world:
+        raise ValueError(f"--nproc {args.nproc}, but torchrun started {dist.world} processes")
+    try:
+        trainer = Trainer(cfg, args.out, command=_command_line(args), device=args.device, dist=dist)
+        say = print if dist.is_main else (lambda *_: None)
+        if args.resume:
+            resume = Path(args.resume)
+            if resume == Path(args.out) or (resume / "checkpoints").is_dir():
+                found = latest_checkpoint(resume)
+                if found is None:
+                    raise SystemExit(f"xil train: {resume} has no checkpoints to resume from")
+                resume = found
+            trainer.resume(resume)
+            say(f"xil train: resumed from {resume} at step {trainer.step}")
+        processes = f" in {dist.world} processes" if dist.world > 1 else ""
+        say(
+            f"xil train: {cfg.name}: {trainer.policy.num_parameters():,} parameters"
+            f"{match_note(trainer.cfg)}, "
+            f"{len(trainer.data)} samples from {trainer.data.n_demos} demos{processes}"
+        )
+        model = trainer.fit(progress=not args.quiet)
+        say(f"xil train: final EMA model -> {model}")
+    finally:
+        dist.stop()
     return 0
 
 
@@ -469,6 +482,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume", help="a checkpoint directory, or a run directory (latest checkpoint)"
     )
     p.add_argument("--device", default="cpu", help="cpu (default), cuda or cuda:N")
+    p.add_argument(
+        "--nproc",
+        type=int,
+        help="train in N processes with DDP (re-runs this command under torchrun; gloo on "
+        "CPU, nccl and one GPU each with --device cuda); batch_size stays the global batch",
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_train)
 
@@ -536,7 +555,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_serve)
 
     p = sub.add_parser("eval", help="evaluate a served policy in robosuite or on a LIBERO suite")
-    p.add_argument("--server", default="127.0.0.1:50051")
+    p.add_argument(
+        "--server",
+        default="127.0.0.1:50051",
+        help="HOST:PORT; replicas: HOST:PORT,HOST:PORT (balanced round-robin, a session "
+        "fails over to another) or dns:///NAME:PORT (docs/scaling.md)",
+    )
     p.add_argument("--task", default="Lift", help="robosuite task (without --suite)")
     p.add_argument(
         "--suite",
@@ -592,7 +616,11 @@ def build_parser() -> argparse.ArgumentParser:
         "replay", help="check, replay against a server, or render an `xil eval --record` file"
     )
     p.add_argument("file", type=Path, help="a recording (.xilrec)")
-    p.add_argument("--server", help="resend its frames to HOST:PORT and compare the chunks")
+    p.add_argument(
+        "--server",
+        help="resend its frames to HOST:PORT and compare the chunks (replicas: "
+        "HOST:PORT,HOST:PORT or dns:///NAME:PORT, docs/scaling.md)",
+    )
     p.add_argument(
         "--model-name", default=None, help="--server: model to ask for (default: recorded)"
     )
@@ -672,7 +700,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_export)
 
     p = sub.add_parser("info", help="print a server's GetPolicyInfo")
-    p.add_argument("--server", default="127.0.0.1:50051")
+    p.add_argument(
+        "--server",
+        default="127.0.0.1:50051",
+        help="HOST:PORT, several comma-separated, or dns:///NAME:PORT",
+    )
     p.add_argument("--model", default="", help="which served model (default: the server's)")
     add_connection_flags(p)
     p.set_defaults(func=_info)
