@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	# torch first and pinned: an unpinned torch would pull a multi-GB CUDA build.
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[serve,train,sim,onnx,language,video,dev]'
+	$(PY) -m pip install -q -e '.[serve,train,sim,onnx,language,video,ray,dev]'
 	touch $@
 
 install: $(STAMP)

@@ -173,6 +173,7 @@ def _run_options(args: argparse.Namespace) -> dict[str, Any]:
         "denoising_steps": args.denoising_steps,
         "execute": args.execute,
         "workers": args.workers,
+        "ray": args.ray,
         "realtime": realtime_options(args),
         "record": str(args.record) if args.record else None,
     }
@@ -590,7 +591,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model-name", default="", help="model to ask the server for")
     p.add_argument("--report", type=Path, default=None, help="write the JSON report here")
     p.add_argument(
-        "--workers", type=int, default=1, help="episodes in parallel processes (default 1)"
+        "--workers",
+        type=int,
+        default=1,
+        help="episodes in parallel processes (default 1); with --ray and no address, the "
+        "local Ray's CPUs",
+    )
+    p.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS",
+        help="run the episodes as Ray tasks: alone, on a Ray started here (loopback only); "
+        "with a cluster's ADDRESS (HOST:PORT, ray://HOST:PORT, auto), there (pip install -e "
+        "'.[ray]'; docs/scaling.md)",
     )
     p.add_argument(
         "--instruction", default="", help="each episode's instruction (language-conditioned models)"

@@ -10,8 +10,9 @@ Wilson interval, episode lengths and the client-measured round-trip latency of e
 The environment observes exactly what the served model declares (``GetPolicyInfo``): its
 low-dim keys, the cameras of its ``<camera>_image`` / ``<camera>_depth`` keys at their sizes,
 a ``pointcloud`` of its N points (``clients.sim.env.env_options_for``). With ``workers`` > 1
-the episodes run in that many processes, each with its own environment, client and streams;
-the per-episode results are merged into one report, ordered by seed as with one worker.
+the episodes run in that many processes, each with its own environment, client and streams,
+and with ``ray`` as Ray tasks the same way (``clients.sim.ray_workers``); the per-episode
+results are merged into one report, ordered by seed as with one worker.
 
 With ``realtime`` (``xil eval --realtime``, docs/realtime.md) the episodes run on a simulated
 clock on which latency costs control periods, under an execution strategy

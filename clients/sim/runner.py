@@ -1,7 +1,7 @@
 """The evaluation runner both simulator clients share (robosuite: ``clients.sim.evaluate``,
 LIBERO: ``clients.libero.evaluate``): episodes over ``StreamActions``, chunk execution, worker
-processes and the report's statistics. It imports no simulator: a ``Simulator`` supplies the
-environments.
+processes (or Ray tasks: ``clients.sim.ray_workers``) and the report's statistics. It imports no
+simulator: a ``Simulator`` supplies the environments.
 
 An ``Episode`` is one session: the environment's reset (a seed, or a LIBERO init state), the
 instruction sent with the session's Reset, and the horizon. Episodes of one ``task`` share an
@@ -16,7 +16,7 @@ import multiprocessing
 import sys
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from multiprocessing.util import Finalize
 from pathlib import Path
@@ -41,7 +41,11 @@ class RunOptions:
     model: str = ""
     denoising_steps: int | None = None
     execute: int | None = None  # actions executed per chunk; None = the whole chunk
-    workers: int = 1  # episodes in parallel processes
+    workers: int = 1  # episodes in parallel processes (with ``ray`` "local": Ray's CPUs)
+    # xil eval --ray: episodes as Ray tasks (clients.sim.ray_workers); "local" starts a Ray
+    # on this machine, loopback only; an address (HOST:PORT, ray://HOST:PORT, auto) joins a
+    # cluster. None: the processes above.
+    ray: str | None = None
     # xil eval --realtime: a simulated clock on which latency costs control periods, and the
     # execution strategy (clients.realtime); None: the synchronous runner below.
     realtime: RealtimeOptions | None = None
@@ -179,26 +183,59 @@ class _Envs:
             self.env = None
 
 
-# One client and one environment cache per worker process, made by _init_worker.
+# One client and one environment cache per worker process (a pool's, or a Ray worker's),
+# made by _init_worker.
 _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(sim: Simulator, options: RunOptions) -> None:
+    """The worker's client and environment cache for ``sim`` and ``options``; a Ray worker
+    that served another evaluation before closes that one's first."""
+    _close_worker()
     client = options.client()
     client.wait_ready()
-    envs = _Envs(sim)
-    _WORKER.update(client=client, envs=envs, sim=sim, options=options)
+    _WORKER.update(client=client, envs=_Envs(sim), sim=sim, options=options)
 
-    def close() -> None:
-        envs.close()
-        client.close()
 
-    Finalize(None, close, exitpriority=10)  # runs when the pool's worker exits
+def _close_worker() -> None:
+    if _WORKER:
+        _WORKER["envs"].close()
+        _WORKER["client"].close()
+        _WORKER.clear()
+
+
+def _init_pool_worker(sim: Simulator, options: RunOptions) -> None:
+    _init_worker(sim, options)
+    Finalize(None, _close_worker, exitpriority=10)  # runs when the pool's worker exits
 
 
 def _worker_episode(episode: Episode) -> dict[str, Any]:
     env = _WORKER["envs"].get(episode.task)
     return run_episode(_WORKER["client"], _WORKER["sim"], env, episode, _WORKER["options"])
+
+
+def _executor(sim: Simulator, options: RunOptions, episodes: int) -> Executor | None:
+    """Where the episodes run: Ray tasks, worker processes, or (None) this process. Both
+    executors run ``_init_worker`` once per process and then ``_worker_episode`` per
+    episode, so an episode is the same function wherever it runs."""
+    if options.ray is not None:
+        from clients.sim.ray_workers import RayExecutor
+
+        return RayExecutor(
+            options.ray,
+            num_cpus=options.workers,
+            initializer=_init_worker,
+            initargs=(sim, options),
+        )
+    if options.workers > 1 and episodes > 1:
+        # spawn, not fork: neither a gRPC channel nor a GL context survives a fork.
+        return ProcessPoolExecutor(
+            max_workers=min(options.workers, episodes),
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_pool_worker,
+            initargs=(sim, options),
+        )
+    return None
 
 
 def run_episodes(
@@ -208,8 +245,9 @@ def run_episodes(
     options: RunOptions,
     progress: bool = True,
 ) -> list[dict[str, Any]]:
-    """Every episode, in ``options.workers`` processes (each with its own environment, client
-    and streams) or in this one with ``client``; results in the order of ``episodes``."""
+    """Every episode, in ``options.workers`` processes or as Ray tasks (``options.ray``), each
+    process with its own environment, client and streams, or in this one with ``client``;
+    results in the order of ``episodes``."""
     recording.check_directory(options, episodes)
     results: list[dict[str, Any] | None] = [None] * len(episodes)
     finished: list[dict[str, Any]] = []
@@ -220,15 +258,9 @@ def run_episodes(
         if progress:
             _progress(len(finished), len(episodes), sum(e["success"] for e in finished))
 
-    if options.workers > 1 and len(episodes) > 1:
-        # spawn, not fork: neither a gRPC channel nor a GL context survives a fork.
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(
-            max_workers=min(options.workers, len(episodes)),
-            mp_context=ctx,
-            initializer=_init_worker,
-            initargs=(sim, options),
-        ) as pool:
+    pool = _executor(sim, options, len(episodes)) if episodes else None
+    if pool is not None:
+        with pool:
             futures = {pool.submit(_worker_episode, e): i for i, e in enumerate(episodes)}
             for future in as_completed(futures):
                 done(futures[future], future.result())
