@@ -100,6 +100,9 @@ bench: $(BENCH_STAMP)
 	$(PY) -m benchmarks.rtc
 	$(PY) -m benchmarks.peers
 	$(PY) -m benchmarks.backbones
+	$(PY) -m benchmarks.train_scaling
+	$(PY) -m benchmarks.eval_scaling
+	$(PY) -m benchmarks.fleet
 
 clean:
 	rm -rf $(VENV) $(LIBERO_VENV) $(PEERS_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
