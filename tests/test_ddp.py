@@ -20,13 +20,12 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 import pytest
 import torch
 from safetensors.numpy import load_file
 
-from tests.conftest import ROOT, SPEC, VISION_SPEC, instructions, observation
+from tests.conftest import ROOT, SPEC, VISION_SPEC, instructions, observation, write_state_demos
 from tests.test_policy_contract import COMBOS, ENCODER_CASE_NAMES, combo, encoder_config
 from training.config import TrainConfig
 from training.distributed import Distributed, ShardedNoise, check_distributed, dropout_fields
@@ -140,15 +139,7 @@ def test_every_trainable_parameter_gets_a_gradient(config: PolicyConfig, spec: P
 
 def write_demos(file: Path) -> Path:
     """Four demos of one 5-d state observation and 7-d actions."""
-    rng = np.random.default_rng(0)
-    with h5py.File(file, "w") as f:
-        data = f.create_group("data")
-        for i in range(4):
-            demo = data.create_group(f"demo_{i}")
-            demo.create_dataset("actions", data=rng.uniform(-1, 1, (30, 7)).astype(np.float32))
-            obs = rng.standard_normal((30, 5)).astype(np.float32)
-            demo.create_group("obs").create_dataset("x", data=obs)
-    return file
+    return write_state_demos(file, demos=4, steps=30, obs_dim=5)
 
 
 def raw_config(data: Path, **overrides: Any) -> dict[str, Any]:

@@ -9,12 +9,11 @@ import subprocess
 import sys
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 import torch
 
-from tests.conftest import tiny_config, write_model
+from tests.conftest import tiny_config, write_model, write_state_demos
 from training.config import TrainConfig
 from training.trainer import Trainer
 from xil_server.checkpoint import CheckpointError, load_checkpoint
@@ -150,15 +149,7 @@ def demo_file(tmp_path: Path) -> Path:
 
 def write_demos(file: Path) -> Path:
     """Two demos of one 3-d state observation and 7-d actions (the HDF5 layout training reads)."""
-    rng = np.random.default_rng(0)
-    with h5py.File(file, "w") as f:
-        data = f.create_group("data")
-        for i in range(2):
-            demo = data.create_group(f"demo_{i}")
-            demo.create_dataset("actions", data=rng.uniform(-1, 1, (12, 7)).astype(np.float32))
-            obs = rng.standard_normal((12, 3)).astype(np.float32)
-            demo.create_group("obs").create_dataset("x", data=obs)
-    return file
+    return write_state_demos(file, demos=2, steps=12, obs_dim=3)
 
 
 def train_config(data: Path) -> TrainConfig:
