@@ -65,12 +65,13 @@ class Limit:
                     f"the server's limit of {self.cap} {self.what} is reached: retry later",
                 )
             self._count += 1
-        released = threading.Event()
+        released = False
 
         def release() -> None:
+            nonlocal released
             with self._lock:
-                if not released.is_set():
-                    released.set()
+                if not released:
+                    released = True
                     self._count -= 1
 
         return release
@@ -269,7 +270,6 @@ class WaitingRoom:
         self._waiting: OrderedDict[int, grpc.ServicerContext] = OrderedDict()
         self._ids = itertools.count()
         self._lock = threading.Lock()
-        self.evicted = 0
 
     @contextmanager
     def enter(self, context: grpc.ServicerContext) -> Iterator[None]:
@@ -278,7 +278,6 @@ class WaitingRoom:
             oldest = None
             if len(self._waiting) >= self.cap:
                 _, oldest = self._waiting.popitem(last=False)
-                self.evicted += 1
             self._waiting[key] = context
         if oldest is not None:
             cancel(oldest, self.EVICTED)
@@ -287,10 +286,6 @@ class WaitingRoom:
         finally:
             with self._lock:
                 self._waiting.pop(key, None)
-
-    def __len__(self) -> int:
-        with self._lock:
-            return len(self._waiting)
 
 
 class BoundedUnary(grpc.ServerInterceptor):

@@ -148,10 +148,10 @@ class PolicyServer:
             min(1.0, self.config.first_message_s),
             self.config.health_reserve,
         )
-        bounded = [health_check]
+        reflection: list[grpc.ServerInterceptor] = []
         if self.config.reflection.enabled:
             limits = self.config.reflection
-            bounded.append(
+            reflection.append(
                 BoundedStream(
                     REFLECTION_PREFIX,
                     self.core.watchdog,
@@ -165,13 +165,12 @@ class PolicyServer:
         if not tokens:
             if self.config.auth_configured():  # the config validator refuses this first
                 raise ConfigError("authentication is configured but no token was found")
-            return bounded
-        refused = self.metrics.responses
+            return [health_check, *reflection]
         auth = TokenAuthInterceptor(
-            tokens, lambda m: refused.labels(m, "UNAUTHENTICATED").inc(), oip.OPEN_METHODS
+            tokens, lambda m: self.core.count(m, "UNAUTHENTICATED"), oip.OPEN_METHODS
         )
-        # Authentication first: a refused call holds no reflection slot.
-        return [health_check, auth, *bounded[1:]]
+        # Authentication before the reflection bound: a refused call holds no reflection slot.
+        return [health_check, auth, *reflection]
 
     def _bind(self, address: str) -> int:
         tls = self.config.tls

@@ -297,13 +297,11 @@ class _Handshakes:
     def __init__(self, cap: int, refusals: RateLimitedLog) -> None:
         self.cap = cap
         self.pending: dict[int, ServerConnection] = {}  # insertion order: oldest first
-        self.evicted = 0
         self.refusals = refusals
 
     def _make_room(self) -> None:
         while len(self.pending) >= self.cap:
             oldest = self.pending.pop(next(iter(self.pending)))
-            self.evicted += 1
             self.refusals.warning(
                 "openpi door: %d connections in their handshake (the cap): closed the oldest, "
                 "from %s",
