@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from xil_cli.record import git_commit
+from xil.provenance import git_commit
 from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, save_checkpoint
 from xil_server.config import ObservationSpec, PolicyConfig, PolicySpec
 from xil_server.normalization import Normalizer
@@ -53,6 +53,27 @@ def percentiles(values: list[float]) -> dict[str, float]:
 
 
 STATE = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "cube_pos": 3}
+
+
+def write_random_demos(
+    file: Path, sizes: Mapping[str, int], demos: int, steps: int, obs_dtype: type = np.float32
+) -> Path:
+    """``demos`` random demos of ``steps`` steps in the HDF5 layout training reads: 7-d
+    actions in [-1, 1] and one standard-normal observation per key of ``sizes`` (its width),
+    from a seeded generator (the same file each time)."""
+    import h5py  # the train and sim extras have it; the rest of this module needs none
+
+    rng = np.random.default_rng(0)
+    with h5py.File(file, "w") as f:
+        data = f.create_group("data")
+        for i in range(demos):
+            demo = data.create_group(f"demo_{i}")
+            actions = rng.uniform(-1, 1, (steps, 7)).astype(np.float32)
+            demo.create_dataset("actions", data=actions)
+            obs = demo.create_group("obs")
+            for key, width in sizes.items():
+                obs.create_dataset(key, data=rng.standard_normal((steps, width)).astype(obs_dtype))
+    return file
 
 
 def save_random_model(out: Path, config: PolicyConfig, spec: PolicySpec) -> Path:

@@ -26,10 +26,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-import h5py
 import numpy as np
 
-from benchmarks.common import ROOT, write_result
+from benchmarks.common import ROOT, write_random_demos, write_result
 from training.distributed import available_cores
 
 CONFIG = ROOT / "configs" / "lift_state_beso.json"
@@ -42,17 +41,7 @@ SIZES |= {"robot0_gripper_qvel": 2, "cube_pos": 3, "cube_quat": 4, "gripper_to_c
 def write_demos(file: Path, demos: int = 100, length: int = 50) -> Path:
     """Random demonstrations with the config's observation keys and sizes, 7-d actions."""
     keys = json.loads(CONFIG.read_text())["policy"]["encoders"][0]["keys"]
-    rng = np.random.default_rng(0)
-    with h5py.File(file, "w") as f:
-        data = f.create_group("data")
-        for i in range(demos):
-            demo = data.create_group(f"demo_{i}")
-            actions = rng.uniform(-1, 1, (length, 7)).astype(np.float32)
-            demo.create_dataset("actions", data=actions)
-            obs = demo.create_group("obs")
-            for key in keys:
-                obs.create_dataset(key, data=rng.standard_normal((length, SIZES[key])))
-    return file
+    return write_random_demos(file, {k: SIZES[k] for k in keys}, demos, length, np.float64)
 
 
 def train(data: Path, out: Path, nproc: int, steps: int, warmup: int) -> float:

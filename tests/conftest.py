@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from benchmarks.common import write_random_demos
 from xil_server.checkpoint import FORMAT_VERSION, CheckpointMeta, save_checkpoint
 from xil_server.config import (
     ObservationSpec,
@@ -223,15 +224,4 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
 def write_state_demos(file: Path, demos: int, steps: int, obs_dim: int) -> Path:
     """``demos`` demos of ``steps`` steps: one ``obs_dim``-d state observation ``x`` and 7-d
     actions in [-1, 1], in the HDF5 layout training reads (seeded: the same file each time)."""
-    import h5py
-
-    rng = np.random.default_rng(0)
-    with h5py.File(file, "w") as f:
-        data = f.create_group("data")
-        for i in range(demos):
-            demo = data.create_group(f"demo_{i}")
-            actions = rng.uniform(-1, 1, (steps, 7)).astype(np.float32)
-            demo.create_dataset("actions", data=actions)
-            obs = rng.standard_normal((steps, obs_dim)).astype(np.float32)
-            demo.create_group("obs").create_dataset("x", data=obs)
-    return file
+    return write_random_demos(file, {"x": obs_dim}, demos, steps)

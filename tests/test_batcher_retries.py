@@ -7,7 +7,6 @@ not drawn from a second time."""
 from __future__ import annotations
 
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +16,7 @@ import pytest
 
 from clients.client import PolicyClient, PolicyError
 from tests.conftest import SPEC, observation
-from tests.test_step_batching import RowWise
+from tests.test_step_batching import RowWise, queue_together
 from xil_server.runtime.engine import load_engine
 from xil_server.serving.batcher import MODES
 from xil_server.serving.config import ServerConfig
@@ -61,14 +60,7 @@ def test_one_bad_row_fails_alone_and_the_others_keep_their_noise(
                 except PolicyError as err:
                     results[i] = err
 
-            threads = [threading.Thread(target=call, args=(i,)) for i in range(4)]
-            with batcher._run_lock:  # the model busy: all four queue, then run as one batch
-                for t in threads:
-                    t.start()
-                while len(batcher) < len(threads):
-                    time.sleep(0.002)
-            for t in threads:
-                t.join()
+            queue_together(batcher, [threading.Thread(target=call, args=(i,)) for i in range(4)])
     finally:
         setattr(engine, name, real)
         server.stop()

@@ -254,6 +254,18 @@ class RowWise:
             setattr(self.runtime, name, real)
 
 
+def queue_together(batcher: Batcher, threads: list[threading.Thread]) -> None:
+    """Start ``threads`` (each sends one request) while the model is held busy, so all of
+    them queue and then run (board) as one batch; wait for them to finish."""
+    with batcher._run_lock:
+        for t in threads:
+            t.start()
+        while len(batcher) < len(threads):
+            time.sleep(0.002)
+    for t in threads:
+        t.join()
+
+
 def step_server(engine: PolicyEngine, **batching: Any) -> PolicyServer:
     config = ServerConfig(port=0, batching={"mode": "step", **batching})
     return PolicyServer({"tiny": engine}, config).start()
@@ -336,14 +348,9 @@ def test_server_a_failing_row_fails_alone(noisy_model: Path) -> None:
                 except PolicyError as err:
                     outcomes[steps] = err
 
-            threads = [threading.Thread(target=call, args=(s,)) for s in (3, 5, 6, 4)]
-            with batcher._run_lock:  # the model busy: all four queue, then board together
-                for t in threads:
-                    t.start()
-                while len(batcher) < len(threads):
-                    time.sleep(0.002)
-            for t in threads:
-                t.join()
+            queue_together(
+                batcher, [threading.Thread(target=call, args=(s,)) for s in (3, 5, 6, 4)]
+            )
             after = client.predict(window, steps=3, seed=3).actions  # still serving
         err = outcomes[5]
         assert isinstance(err, PolicyError) and err.code == grpc.StatusCode.INTERNAL

@@ -182,7 +182,7 @@ def _run_options(args: argparse.Namespace) -> dict[str, Any]:
 def _finish_report(
     args: argparse.Namespace, report: dict[str, Any], show: Callable[[dict[str, Any]], None]
 ) -> None:
-    from xil_cli.record import git_commit
+    from xil.provenance import git_commit
 
     report["command"] = _command_line(args)
     report["git_commit"] = git_commit()

@@ -15,7 +15,6 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from xil.provenance import git_commit as git_commit  # re-exported: moved to xil.provenance
 from xil_server.checkpoint import CONFIG_FILE, CheckpointError, CheckpointMeta, load_meta
 
 
