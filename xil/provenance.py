@@ -24,3 +24,16 @@ def git_commit() -> str | None:
     except (OSError, subprocess.CalledProcessError):
         return None
     return head + ("-dirty" if status.strip() else "")
+
+
+def portable(command: str) -> str:
+    """``command`` as a clone can read it, for the records a checkout commits: an absolute
+    path outside this repository (where a run kept its recordings or scratch reports on one
+    machine) becomes ``DIR/<name>``."""
+    root = Path(__file__).resolve().parents[1]
+    words = []
+    for word in command.split(" "):
+        if word.startswith("/") and not Path(word).resolve().is_relative_to(root):
+            word = f"DIR/{Path(word).name}"
+        words.append(word)
+    return " ".join(words)

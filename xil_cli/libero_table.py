@@ -15,6 +15,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from xil.provenance import portable
+
 
 def parse_columns(specs: list[str]) -> list[tuple[str, Path]]:
     """``["state BESO=results/a.json", ...]`` -> [(label, path)], each report present."""
@@ -42,18 +44,6 @@ def load_report(path: Path) -> dict[str, Any]:
 
 def _cell(row: dict[str, Any]) -> str:
     return f"{100 * row['success_rate']:.1f} % ({row['successes']}/{row['episodes']})"
-
-
-def portable(command: str) -> str:
-    """``command`` as a clone can read it: an absolute path outside this repository (where a
-    run kept its recordings or scratch reports on one machine) becomes ``DIR/<name>``."""
-    root = Path(__file__).resolve().parents[1]
-    words = []
-    for word in command.split(" "):
-        if word.startswith("/") and not Path(word).resolve().is_relative_to(root):
-            word = f"DIR/{Path(word).name}"
-        words.append(word)
-    return " ".join(words)
 
 
 def _source(label: str, path: Path, report: dict[str, Any], base: Path) -> str:

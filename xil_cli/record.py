@@ -15,6 +15,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from xil.provenance import portable
 from xil_server.checkpoint import CONFIG_FILE, CheckpointError, CheckpointMeta, load_meta
 
 
@@ -25,7 +26,9 @@ def evaluation_record(report: dict[str, Any], report_path: str) -> dict[str, Any
     return {
         "report": report_path,
         "report_sha256": hashlib.sha256(Path(report_path).read_bytes()).hexdigest(),
-        "command": report.get("command"),
+        "command": portable(command)
+        if isinstance(command := report.get("command"), str)
+        else command,
         "git_commit": report.get("git_commit"),
         # a LIBERO report (xil eval --suite) names its suite, tasks and init states instead
         **(
