@@ -1,6 +1,8 @@
-# X-IL policy server images. Two targets:
+# X-IL policy server images. Three targets:
 #   slim   onnxruntime, no torch: serves an exported ONNX model directory (`xil export`)
 #   torch  torch 2.13.0 (CPU): serves checkpoints (model.safetensors) directly
+#   sim    a simulator worker: robosuite 1.5.2 + MuJoCo, no torch, runs `xil eval` against a
+#          server (deploy/compose.yaml)
 #
 #   xil export --model models/lift-state-beso --out models/lift-state-beso-onnx   # slim only
 #   docker build --build-arg BASE=python:3.11-slim --target slim  -t xil-server:slim  .
@@ -35,9 +37,9 @@ COPY scripts/container/pip/ /tmp/pip/
 RUN python3 -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 # The build requirements, the base dependencies and one extra's, read from pyproject.toml:
-# /tmp/requirements-<extra>.txt for the `serve-onnx` (slim) and `serve` (torch) extras.
+# /tmp/requirements-<extra>.txt for the `serve-onnx` (slim), `serve` (torch) and `sim` extras.
 COPY pyproject.toml /tmp/pyproject.toml
-RUN for extra in serve-onnx serve; do python -c "import sys, tomllib; \
+RUN for extra in serve-onnx serve sim; do python -c "import sys, tomllib; \
 p = tomllib.load(open('/tmp/pyproject.toml', 'rb')); \
 print('\n'.join(p['build-system']['requires'] + p['project']['dependencies'] \
 + p['project']['optional-dependencies'][sys.argv[1]]))" "$extra" \
@@ -72,6 +74,20 @@ RUN if [ "${TORCH_TRIM}" = 1 ]; then \
 RUN pip install -r /tmp/requirements-serve.txt
 COPY --from=sources /src /src
 RUN pip install --no-deps --no-build-isolation /src \
+ && rm -rf /opt/venv/share
+
+FROM build-base AS sim-build
+LABEL xil-server.stage=sim-build
+# robosuite's keyboard device needs pynput, whose evdev has no wheel: a compiler in this
+# discarded stage only.
+RUN apt-get update -q \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends \
+        gcc libc6-dev linux-libc-dev python3.11-dev \
+ && rm -rf /var/lib/apt/lists/*
+RUN pip install -r /tmp/requirements-sim.txt
+COPY --from=sources /src /src
+RUN pip install --no-deps --no-build-isolation /src \
+ && pip uninstall -y pip setuptools \
  && rm -rf /opt/venv/share
 
 # ---------------------------------------------------------------- runtime stages
@@ -117,3 +133,24 @@ ENV XIL_MODEL=/models/${MODEL_NAME}
 RUN python -c "import os, pathlib; from xil_server.runtime.engine import load_engine; \
 e = load_engine(pathlib.Path(os.environ['XIL_MODEL'])); print('loaded', e.meta.name)"
 USER xil
+
+FROM runtime-base AS sim
+# robosuite renders offscreen with EGL (it sets MUJOCO_GL=egl itself): Mesa's software
+# rasteriser, as on the CI machines (.ci/run); its opencv-python needs GLib's libgthread.
+RUN apt-get update -q \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends \
+        libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libopengl0 libglib2.0-0 \
+ && rm -rf /var/lib/apt/lists/*
+COPY --from=sim-build /opt/venv /opt/venv
+# The build fails if torch sneaks in through a dependency: a worker only talks to a server.
+RUN if python -c "import torch" 2>/dev/null; then \
+        echo "error: torch is importable in the sim image" >&2; exit 1; fi \
+ && python -c "import robosuite, clients.sim.env; print('robosuite', robosuite.__version__)"
+HEALTHCHECK NONE
+# robosuite's numba functions cache their compilations, which the xil user cannot write
+# beside the package.
+ENV NUMBA_CACHE_DIR=/tmp/numba-cache
+USER xil
+WORKDIR /tmp
+# A worker is told what to evaluate: `xil eval --server HOST:PORT ...` (deploy/compose.yaml).
+CMD ["xil", "eval", "--help"]

@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 PORT ?= 50051
 EPISODES ?= 20
 
-.PHONY: install libero peers demo libero-demo test lint pytest proto bench clean
+.PHONY: install libero peers demo libero-demo test test-deploy lint pytest proto bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -72,6 +72,14 @@ pytest: install
 	$(call side_env,libero,the LIBERO tests)
 	$(call side_env,peers,the openpi-client and tritonclient tests)
 	$(PY) -m pytest -q
+
+# deploy/ played with podman (docs/scaling.md): builds the slim server and sim worker
+# images (scripts/build_images.sh installs podman from Debian and debootstraps a base image:
+# a few minutes the first time), then the tests marked `deploy` (kube play, compose).
+test-deploy: install
+	$(call side_env,peers,the tritonclient check of the played pods)
+	TARGETS="slim sim" SKIP_TESTS=1 scripts/build_images.sh | tail -n 1
+	$(PY) -m pytest -q -m deploy tests/test_deploy.py
 
 lint: install
 	$(VENV)/bin/ruff check .

@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# Build the two server images (Dockerfile targets `slim` and `torch`) with podman, without a
-# Docker daemon and without pulling from a container registry, then smoke-test them.
+# Build the server images (Dockerfile targets `slim` and `torch`) and, when asked, the
+# simulator worker (`sim`) with podman, without a Docker daemon and without pulling from a
+# container registry, then smoke-test the servers.
 #
-#   scripts/build_images.sh                 # both targets
-#   TARGETS=torch scripts/build_images.sh   # only one
+#   scripts/build_images.sh                      # slim and torch
+#   TARGETS=torch scripts/build_images.sh        # only one
+#   TARGETS="slim sim" scripts/build_images.sh   # what deploy/ uses (make test-deploy)
 #
 # Steps: install podman/runc/debootstrap if missing; make the base image (a debootstrapped
 # Debian with python3.11 + venv, imported as $BASE_IMAGE; cached); assemble a temporary build
@@ -12,7 +14,7 @@
 # health SERVING from the host, run the image's own HEALTHCHECK, send one Predict with the
 # host's client library; stop. The last line printed is one JSON object.
 #
-# Environment: TARGETS ("slim torch"), BASE_IMAGE (localhost/xil-base:<suite>), REBUILD_BASE=1,
+# Environment: TARGETS ("slim torch"; also "sim"), BASE_IMAGE (localhost/xil-base:<suite>), REBUILD_BASE=1,
 # DEBIAN_MIRROR / SUITE (default: this host's apt mirror and release), ONNX_MODEL_DIR (an
 # existing export to use instead of running `xil export`), SKIP_TESTS=1, KEEP_CONTEXT=1.
 set -euo pipefail

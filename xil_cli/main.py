@@ -65,6 +65,9 @@ def _train(args: argparse.Namespace) -> int:
         )
         model = trainer.fit(progress=not args.quiet)
         say(f"xil train: final EMA model -> {model}")
+        # Every rank done with its collectives before any tears its group down: a gloo rank
+        # whose peer closed the connections first can abort at exit ("terminate called").
+        dist.barrier()
     finally:
         dist.stop()
     return 0
