@@ -111,6 +111,8 @@ bench: $(BENCH_STAMP)
 	$(PY) -m benchmarks.train_scaling
 	$(PY) -m benchmarks.eval_scaling
 	$(PY) -m benchmarks.fleet
+	$(PY) -m benchmarks.images
+	$(PY) -m benchmarks.deadline
 
 clean:
 	rm -rf $(VENV) $(LIBERO_VENV) $(PEERS_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -19,7 +19,12 @@ replays its history there, and a unary call's retry (the same request, the same 
 picked onto another one too: a seeded episode gets the chunks the lost replica would have
 sent.
 
-Needs grpcio + numpy only.
+Camera frames (uint8 (H, W, 3) or (H, W, 1) observations) can travel as JPEG or PNG files
+(``image_encoding="jpeg:90"``, ``"png"``: :class:`xil.images.ImageEncoding`) instead of raw bytes; the
+server decodes them (docs/wire.md, "Encoded images"). A Predict window of several frames
+(obs_history > 1) stays raw: an encoded tensor holds one image.
+
+Needs grpcio + numpy only (+ simplejpeg or Pillow to send JPEG or PNG frames).
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ from typing import Any
 import grpc
 import numpy as np
 
-from xil import tensors
+from xil import images, tensors
 from xil.v1 import policy_pb2 as pb
 from xil.v1 import policy_pb2_grpc as pb_grpc
 
@@ -194,12 +199,17 @@ def decode_chunk(msg: pb.ActionChunk) -> Chunk:
     return Chunk(tensors.decode(msg.actions, "actions"), msg.denoising_steps, msg.inference_ms)
 
 
-def request_options(steps: int | None, seed: int | None, model: str) -> pb.RequestOptions:
-    """A request's options: ``steps`` and ``seed`` set only when given (None: the model's
-    default step count; fresh noise)."""
+def request_options(
+    steps: int | None, seed: int | None, model: str, deadline_ms: float | None = None
+) -> pb.RequestOptions:
+    """A request's options: ``steps``, ``deadline_ms`` (a latency budget instead of a step
+    count: the server picks the steps, docs/wire.md) and ``seed`` set only when given (None:
+    the model's default step count; fresh noise)."""
     opts = pb.RequestOptions(model=model)
     if steps is not None:
         opts.denoising_steps = steps
+    if deadline_ms is not None:
+        opts.deadline_ms = deadline_ms
     if seed is not None:
         opts.seed = seed
     return opts
@@ -215,7 +225,8 @@ class PolicyClient:
     balanced round-robin, docs/scaling.md). ``tls_ca``: PEM CA that signed the server's
     certificate (enables TLS); ``tls_cert``/``tls_key``: client certificate for mutual TLS;
     ``tls_server_name``: the name the certificate must carry (default: the target's host, a
-    list's first); ``token``: bearer token."""
+    list's first); ``token``: bearer token. ``image_encoding``: how camera frames are sent (``""``
+    raw, ``"png"``, ``"jpeg:Q"``)."""
 
     def __init__(
         self,
@@ -227,7 +238,9 @@ class PolicyClient:
         tls_cert: Path | None = None,
         tls_key: Path | None = None,
         tls_server_name: str | None = None,
+        image_encoding: str | images.ImageEncoding = "",
     ) -> None:
+        self.image_encoding = images.ImageEncoding.of(image_encoding)
         self.target = target if isinstance(target, str) else ",".join(target)
         self.resolved = resolved = resolve_target(target)
         self.model = model
@@ -299,27 +312,48 @@ class PolicyClient:
             )
         return self._declared
 
+    def with_images(self, encoding: str | images.ImageEncoding) -> PolicyClient:
+        """This client, sending camera frames as ``encoding`` from now on (``""`` raw,
+        ``"png"``, ``"jpeg:Q"``); returns it."""
+        self.image_encoding = images.ImageEncoding.of(encoding)
+        return self
+
     def prepare(
         self,
-        obs: Mapping[str, np.ndarray],
+        obs: Mapping[str, np.ndarray | images.EncodedImage],
         into: MutableMapping[str, pb.Tensor] | None = None,
     ) -> MutableMapping[str, pb.Tensor]:
         """Select the keys the policy declares and cast to its dtypes; a missing key or a
         wrong frame shape is reported here, before anything is sent. ``into``: a message's
-        observation map to fill in place (a request's ``observations``), else a new dict."""
+        observation map to fill in place (a request's ``observations``), else a new dict.
+        A camera frame of exactly its declared shape is encoded as :attr:`image_encoding` says; an
+        :class:`~xil.images.EncodedImage` (as a recording holds it) is sent as it is."""
         out: MutableMapping[str, pb.Tensor] = {} if into is None else into
         for name, dtype, frame in self.declared:
             if name not in obs:
                 raise KeyError(f"observation {name!r} needed by the policy is missing")
-            array = np.asarray(obs[name], dtype=dtype)
-            if frame and array.shape[-len(frame) :] != frame:
-                raise ValueError(
-                    f"observation {name!r}: shape {array.shape}, frame {frame} expected"
-                )
-            if into is None:
-                out[name] = tensors.encode(array)
+            msg = pb.Tensor() if into is None else out[name]  # a map entry: created empty
+            value = obs[name]
+            if isinstance(value, images.EncodedImage):
+                if value.shape != frame or np.dtype(value.dtype) != dtype:
+                    raise ValueError(
+                        f"observation {name!r}: an encoded {value.dtype} {list(value.shape)} "
+                        f"image, frame {dtype.name} {list(frame)} expected"
+                    )
+                tensors.fill_image(msg, value)
             else:
-                tensors.fill(out[name], array)  # a map entry, created empty by the lookup
+                array = np.asarray(value, dtype=dtype)
+                if frame and array.shape[-len(frame) :] != frame:
+                    raise ValueError(
+                        f"observation {name!r}: shape {array.shape}, frame {frame} expected"
+                    )
+                encoding = self.image_encoding
+                if encoding and array.shape == frame and images.encodable(dtype, frame):
+                    tensors.fill_image(msg, encoding.encode(array))
+                else:
+                    tensors.fill(msg, array)
+            if into is None:
+                out[name] = msg
         return out
 
     def predict(
@@ -329,10 +363,12 @@ class PolicyClient:
         seed: int | None = None,
         instruction: str = "",
         prefix: RtcPrefix | None = None,
+        deadline_ms: float | None = None,
     ) -> Chunk:
         """Stateless: ``obs[key]`` is (obs_history, *frame), or *frame when the history is 1.
-        ``prefix``: real-time chunking; stateless, so its ``actions`` must be set."""
-        options = request_options(steps, seed, self.model)
+        ``prefix``: real-time chunking; stateless, so its ``actions`` must be set.
+        ``deadline_ms``: a latency budget instead of ``steps`` (the chunk says what ran)."""
+        options = request_options(steps, seed, self.model, deadline_ms)
         return self.send(self.request(obs, options, instruction, prefix))
 
     def send(self, request: pb.PredictRequest) -> Chunk:
@@ -355,9 +391,13 @@ class PolicyClient:
         return request
 
     def session(
-        self, instruction: str = "", steps: int | None = None, seed: int | None = None
+        self,
+        instruction: str = "",
+        steps: int | None = None,
+        seed: int | None = None,
+        deadline_ms: float | None = None,
     ) -> Session:
-        return Session(self, instruction, steps=steps, seed=seed)
+        return Session(self, instruction, steps=steps, seed=seed, deadline_ms=deadline_ms)
 
 
 class Session:
@@ -377,12 +417,14 @@ class Session:
         steps: int | None = None,
         seed: int | None = None,
         reconnects: int = 3,
+        deadline_ms: float | None = None,
     ) -> None:
         self.client = client
         self.reconnects = reconnects
         self.reconnected = 0
         self._reset = pb.Reset(
-            instruction=instruction, options=request_options(steps, seed, client.model)
+            instruction=instruction,
+            options=request_options(steps, seed, client.model, deadline_ms),
         )
         self._history: deque[pb.Frame] = deque(maxlen=max(1, client.info.obs_history))
         self._next_index = 0  # the episode's index of the next frame
@@ -483,11 +525,16 @@ class Session:
                 time.sleep(0.2)
 
     def reset(
-        self, instruction: str = "", steps: int | None = None, seed: int | None = None
+        self,
+        instruction: str = "",
+        steps: int | None = None,
+        seed: int | None = None,
+        deadline_ms: float | None = None,
     ) -> None:
         """Start a new episode on the same stream."""
         self._reset = pb.Reset(
-            instruction=instruction, options=request_options(steps, seed, self.client.model)
+            instruction=instruction,
+            options=request_options(steps, seed, self.client.model, deadline_ms),
         )
         self._history.clear()
         self._next_index = 0
@@ -500,14 +547,18 @@ class Session:
         predict: bool = True,
         steps: int | None = None,
         prefix: RtcPrefix | None = None,
+        deadline_ms: float | None = None,
     ) -> Chunk | None:
         """Send one frame (*frame per key); returns the chunk, or None when ``predict`` is False.
         ``prefix``: real-time chunking; with ``actions`` None the server continues the last
-        chunk this session returned (after ``executed`` of its actions)."""
+        chunk this session returned (after ``executed`` of its actions). ``steps`` or
+        ``deadline_ms`` override the episode's for this frame."""
         msg = pb.Frame(predict=predict)
         self.client.prepare(frame, msg.observations)
         if steps is not None:
             msg.options.denoising_steps = steps
+        if deadline_ms is not None:
+            msg.options.deadline_ms = deadline_ms
         if prefix is not None:
             msg.prefix.CopyFrom(prefix.message())
         response = self._exchange_prefixed(msg, prefix)

@@ -2,7 +2,8 @@
 
 A recording is a file of concatenated msgpack messages (arrays in openpi's tagged-map layout,
 ``xil.msgpack_arrays``; never pickle): one header, one message per frame sent to the server,
-then a footer. Each message is written and flushed as soon as it is complete, so a crash loses
+then a footer. A camera frame sent as JPEG or PNG (``xil eval --jpeg-quality``) is recorded as
+the very file sent (an ``__image__`` map) and read back decoded, as the server decoded it. Each message is written and flushed as soon as it is complete, so a crash loses
 at most the frame being written. The fields are specified in docs/recordings.md; ``read``
 checks every one of them and names the frame of anything wrong.
 
@@ -27,7 +28,7 @@ from typing import IO, Any
 import numpy as np
 from google.protobuf.json_format import MessageToDict
 
-from xil import msgpack_arrays, tensors
+from xil import images, msgpack_arrays, tensors
 
 FORMAT = "xil-episode-recording"
 VERSION = 1
@@ -124,10 +125,14 @@ class Recorder:
         self.file.flush()  # in the OS's hands: a crash of this process loses nothing written
 
     def frame(
-        self, sent: dict[str, np.ndarray], predict: bool, chunk: Any, round_trip_ms: float
+        self,
+        sent: dict[str, np.ndarray | images.EncodedImage],
+        predict: bool,
+        chunk: Any,
+        round_trip_ms: float,
     ) -> None:
-        """A frame was sent (``sent``: the arrays as sent, after ``prepare``) and answered
-        (``chunk``: a clients.client.Chunk, or None for ``predict=False``)."""
+        """A frame was sent (``sent``: the arrays, or encoded files, as sent after ``prepare``)
+        and answered (``chunk``: a clients.client.Chunk, or None for ``predict=False``)."""
         self._flush_frame()
         self._pending = {
             "kind": "frame",
@@ -175,10 +180,11 @@ class _RecordingSession:
         self.recorder, self.session = recorder, session
 
     def step(self, frame: Mapping[str, np.ndarray], predict: bool = True) -> Any:
-        # What Session.step sends: the declared keys in their dtypes (decoded back from the
-        # very tensors prepare builds, so the recording cannot drift from the wire).
+        # What Session.step sends: the declared keys in their dtypes (read back from the very
+        # tensors prepare builds, so the recording cannot drift from the wire). A camera frame
+        # sent encoded stays the encoded file: recorded and sent as the same bytes.
         prepared = self.session.client.prepare(frame)
-        sent = {k: tensors.decode(t, k) for k, t in prepared.items()}
+        sent = {k: tensors.received(t, k) for k, t in prepared.items()}
         start = time.perf_counter()
         chunk = self.session.step(sent, predict=predict)
         self.recorder.frame(sent, predict, chunk, (time.perf_counter() - start) * 1e3)
@@ -422,6 +428,11 @@ def _observations(
         )
     for key, (dtype, shape) in specs.items():
         value = observations[key]
+        if isinstance(value, images.EncodedImage):  # a frame sent as JPEG / PNG: its pixels
+            try:
+                value = observations[key] = value.decode(f"observation {key!r}")
+            except tensors.TensorError as err:
+                raise RecordingError(f"{where}: {err}") from None
         if not isinstance(value, np.ndarray) or (value.dtype.name, value.shape) != (dtype, shape):
             raise RecordingError(
                 f"{where}: observation {key!r} is {_describe(value)}, the model declares "

@@ -1,7 +1,13 @@
 """numpy arrays in msgpack, in the layout openpi's ``openpi_client.msgpack_numpy`` uses.
 
 An array is the map ``{b"__ndarray__": True, b"data": bytes, b"dtype": "<f4", b"shape": [..]}``
-and a numpy scalar ``{b"__npgeneric__": True, b"data": value, b"dtype": "<f4"}``. The same
+and a numpy scalar ``{b"__npgeneric__": True, b"data": value, b"dtype": "<f4"}``. An encoded
+camera frame (:mod:`xil.images`) is a map of the same layout under its own tag, ``{b"__image__":
+True, b"encoding": "jpeg", b"data": <the file's bytes>, b"dtype": "|u1", b"shape": [H, W, C]}``
+(dtype and shape: the decoded image's); it unpacks to an :class:`xil.images.EncodedImage`,
+not decoded, so a receiver checks and decodes only the frames it wants, naming them
+(``EncodedImage.decode``). openpi's own unpacker leaves such a map as it is (it builds arrays from
+``__ndarray__`` maps only). The same
 layout serves the openpi websocket door (so ``openpi-client`` talks to ``xil serve``
 unchanged) and the episode recordings (``xil eval --record``), so one module encodes both.
 
@@ -31,6 +37,7 @@ from typing import Any, BinaryIO
 import msgpack
 import numpy as np
 
+from xil import images
 from xil.tensors import DTYPES, MAX_RANK, TensorError, TensorTooLarge, check_shape, from_bytes
 
 ARRAY = b"__ndarray__"
@@ -88,7 +95,7 @@ class Limits:
                 f"Limits.for_message(max_keys={max_keys}, max_bytes={max_bytes}): both must be "
                 "at least 1"
             )
-        map_len = max(max_keys, 4) + KEY_SLACK  # 4: the entries of a tagged array
+        map_len = max(max_keys, 5) + KEY_SLACK  # 5: the entries of a tagged map (an image's)
         return cls(
             max_array_len=max(MAX_LIST_LEN, MAX_RANK),
             max_map_len=map_len,
@@ -123,7 +130,15 @@ _WHAT = {
 
 
 def _pack(obj: Any) -> Any:
-    """msgpack's ``default`` hook: arrays and numpy scalars as tagged maps."""
+    """msgpack's ``default`` hook: arrays, numpy scalars and encoded frames as tagged maps."""
+    if isinstance(obj, images.EncodedImage):
+        return {
+            images.IMAGE: True,
+            b"encoding": obj.encoding,
+            b"data": obj.data,
+            b"dtype": np.dtype(obj.dtype).str,
+            b"shape": list(obj.shape),
+        }
     if isinstance(obj, np.ndarray | np.generic):
         if obj.dtype.name not in DTYPES:
             raise TensorError(f"dtype {obj.dtype} cannot be packed; supported: {', '.join(DTYPES)}")
@@ -186,6 +201,22 @@ def _array(obj: dict[Any, Any], max_elements: int) -> np.ndarray:
     return from_bytes(data, dtype, shape, where).astype(dtype.newbyteorder("="), copy=False)
 
 
+def _image(obj: dict[Any, Any], max_elements: int) -> images.EncodedImage:
+    where = "image"
+    encoding = obj.get(b"encoding")
+    if not isinstance(encoding, str):
+        raise TensorError(
+            f"{where}: encoding is {type(encoding).__name__}, expected a string "
+            f"({', '.join(images.ENCODINGS)})"
+        )
+    dtype = _dtype(obj.get(b"dtype"), where)
+    shape = _shape(obj.get(b"shape"), where, max_elements)
+    data = obj.get(b"data")
+    if not isinstance(data, bytes):
+        raise TensorError(f"{where}: data is {type(data).__name__}, expected bytes")
+    return images.EncodedImage(encoding, shape, data, dtype.name)
+
+
 def _scalar(obj: dict[Any, Any]) -> np.generic:
     dtype = _dtype(obj.get(b"dtype"), "scalar")
     data = obj.get(b"data")
@@ -218,6 +249,8 @@ class _Decoder:
         self._count()
         if obj.get(ARRAY) is True:
             return _array(obj, self.max_elements)
+        if obj.get(images.IMAGE) is True:
+            return _image(obj, self.max_elements)
         if obj.get(SCALAR) is True:
             return _scalar(obj)
         return obj

@@ -1,17 +1,23 @@
-"""numpy <-> ``xil.v1.Tensor``: raw little-endian bytes + dtype + shape.
+"""numpy <-> ``xil.v1.Tensor``: raw little-endian bytes + dtype + shape, or an encoded image.
 
 Decoding is strict and typed: anything that is not a well-formed tensor raises
 :class:`TensorError` with a message naming the tensor and the problem, never a bare
-numpy/protobuf exception. The decoded array is a zero-copy, read-only view of the bytes.
+numpy/protobuf exception. The decoded array is a zero-copy, read-only view of the bytes; a
+tensor with an ``encoding`` (JPEG, PNG) is decoded by :mod:`xil.images`, which checks the
+file's header against the declared shape first.
 """
 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from xil.v1 import policy_pb2 as pb
+
+if TYPE_CHECKING:
+    from xil.images import EncodedImage
 
 # The dtypes the wire carries, by their numpy names.
 DTYPES: dict[str, np.dtype] = {
@@ -50,6 +56,16 @@ def fill(msg: pb.Tensor, array: np.ndarray | float | int) -> pb.Tensor:
     msg.dtype = name
     msg.shape.extend(arr.shape)
     msg.data = arr.tobytes()  # C order, whatever the array's layout
+    return msg
+
+
+def fill_image(msg: pb.Tensor, image: EncodedImage) -> pb.Tensor:
+    """Write an encoded frame (``xil.images``) into ``msg``: its file bytes, the encoding and
+    the decoded image's dtype and shape."""
+    msg.dtype = image.dtype
+    msg.shape.extend(image.shape)
+    msg.data = image.data
+    msg.encoding = image.encoding
     return msg
 
 
@@ -93,9 +109,24 @@ def decode(msg: pb.Tensor, name: str = "tensor", max_elements: int = 1 << 26) ->
     if dtype is None:
         raise TensorError(f"{name}: unknown dtype {msg.dtype!r}; supported: {', '.join(DTYPES)}")
     shape = tuple(msg.shape)  # a repeated int64 field: Python ints
+    if msg.encoding:
+        from xil import images  # (which imports this module)
+
+        image = images.EncodedImage(msg.encoding, shape, msg.data, msg.dtype)
+        return image.decode(name, max_elements)
     check_shape(shape, name, max_elements)
     # msg.data read once: each read of a bytes field can copy the whole payload
     return from_bytes(msg.data, dtype, shape, name)
+
+
+def received(msg: pb.Tensor, name: str = "tensor") -> np.ndarray | EncodedImage:
+    """What ``msg`` carries as sent: the array of raw bytes, or the encoded frame itself
+    (checked against its header, not decoded), e.g. to record or resend the same bytes."""
+    if msg.encoding:
+        from xil import images
+
+        return images.check(msg.encoding, msg.dtype, tuple(msg.shape), msg.data, name)
+    return decode(msg, name)
 
 
 def encode_map(arrays: dict[str, np.ndarray]) -> dict[str, pb.Tensor]:

@@ -161,6 +161,7 @@ def _eval(args: argparse.Namespace) -> int:
         instruction=args.instruction,
         pointcloud_cameras=[c.strip() for c in args.pointcloud_cameras.split(",") if c.strip()]
         or None,
+        image_encoding=_image_encoding(args),
     )
     report = evaluate(cfg, progress=not args.quiet)
     _finish_report(args, report, print_summary)
@@ -174,12 +175,24 @@ def _run_options(args: argparse.Namespace) -> dict[str, Any]:
         "server": args.server,
         "model": args.model_name,
         "denoising_steps": args.denoising_steps,
+        "deadline_ms": args.deadline_ms,
         "execute": args.execute,
         "workers": args.workers,
         "ray": args.ray,
         "realtime": realtime_options(args),
         "record": str(args.record) if args.record else None,
     }
+
+
+def _image_encoding(args: argparse.Namespace) -> str:
+    """``--jpeg-quality Q`` / ``--png`` as an EvalConfig / SuiteConfig ``image_encoding``."""
+    from xil.images import ImageEncoding
+
+    if args.png:
+        return "png"
+    if args.jpeg_quality is None:
+        return ""
+    return ImageEncoding("jpeg", args.jpeg_quality).spec  # (refuses a quality beyond 1..100)
 
 
 def _finish_report(
@@ -254,6 +267,7 @@ def _eval_suite(args: argparse.Namespace) -> int:
         tasks=args.tasks,
         init_states=args.init_states,
         horizon=args.horizon,
+        image_encoding=_image_encoding(args),
     )
     report = evaluate_suite(cfg, progress=not args.quiet)
     _finish_report(args, report, print_suite_summary)
@@ -580,7 +594,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed-start", type=int, default=100_000)
-    p.add_argument("--denoising-steps", type=int, default=None)
+    steps = p.add_mutually_exclusive_group()
+    steps.add_argument("--denoising-steps", type=int, default=None)
+    steps.add_argument(
+        "--deadline-ms",
+        type=float,
+        default=None,
+        help="a latency budget per chunk instead of a step count: the server runs the most "
+        "steps that fit it at its load (docs/wire.md)",
+    )
     p.add_argument(
         "--execute", type=int, default=None, help="actions executed per chunk (default: all)"
     )
@@ -624,6 +646,18 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="DIR",
         help="write one msgpack recording per episode here (docs/recordings.md)",
+    )
+    frames = p.add_mutually_exclusive_group()
+    frames.add_argument(
+        "--jpeg-quality",
+        type=int,
+        default=None,
+        metavar="Q",
+        help="send camera frames as JPEG files of quality Q (1-100) instead of raw bytes "
+        "(docs/wire.md, 'Encoded images')",
+    )
+    frames.add_argument(
+        "--png", action="store_true", help="send camera frames as PNG files (lossless)"
     )
     add_connection_flags(p)
     add_realtime_flags(p)
@@ -709,6 +743,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_steps_flags(p)
     p.set_defaults(func=_steps_study)
+
+    from xil_cli.import_xil import add_flags as add_import_xil_flags
+    from xil_cli.import_xil import run as import_xil
+
+    p = sub.add_parser("import-xil", help="import a run of the reference X-IL code")
+    add_import_xil_flags(p)
+    p.set_defaults(func=import_xil)
 
     p = sub.add_parser("export", help="export a checkpoint to ONNX (served without torch)")
     p.add_argument("--model", type=Path, required=True, help="checkpoint directory")

@@ -104,5 +104,11 @@ def add_study_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=Path, default=Path("models/lift-state-beso"))
     p.add_argument("--model-name", default="", help="model to ask --server for")
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument(
+        "--deadline-ms",
+        type=float,
+        default=None,
+        help="every cell's chunks with this latency budget instead of the default step count",
+    )
     add_bid_rtc_flags(p)
     p.add_argument("--quiet", action="store_true")

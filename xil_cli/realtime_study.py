@@ -46,6 +46,9 @@ class StudyConfig:
     bid_samples: int = 4
     rtc_horizon: int = 0  # RealtimeOptions': 0 = half the chunk
     rtc_method: str = "guided"
+    # Every cell's chunks asked with this latency budget instead of the model's default
+    # step count (docs/wire.md, "Latency budgets"); None: the default steps.
+    deadline_ms: float | None = None
     command: str = ""
 
     def options(self, strategy: str, latency: float) -> RealtimeOptions:
@@ -85,7 +88,12 @@ def run_cell(cfg: StudyConfig, target: str, strategy: str, latency: float) -> di
     cell = json.loads(path.read_text()) if path.exists() else {"per_episode": []}
     have = len(cell["per_episode"])
     rt = cfg.options(strategy, latency)
-    stored, wanted = cell.get("realtime"), asdict(rt)
+    stored = (
+        None
+        if "realtime" not in cell
+        else {**cell["realtime"], "deadline_ms": cell.get("deadline_ms")}
+    )
+    wanted = {**asdict(rt), "deadline_ms": cfg.deadline_ms}
     if stored is not None and stored != wanted:
         changed = sorted(k for k in {*stored, *wanted} if stored.get(k) != wanted.get(k))
         was = ", ".join(f"{k} {stored.get(k)!r}" for k in changed)
@@ -105,6 +113,7 @@ def run_cell(cfg: StudyConfig, target: str, strategy: str, latency: float) -> di
                 horizon=cfg.horizon,
                 workers=cfg.workers,
                 realtime=rt,
+                deadline_ms=cfg.deadline_ms,
             ),
             progress=False,
         )
@@ -113,6 +122,7 @@ def run_cell(cfg: StudyConfig, target: str, strategy: str, latency: float) -> di
             "latency_ms": latency,
             "model": report["model"],
             "realtime": report["config"]["realtime"],
+            "deadline_ms": cfg.deadline_ms,
             "per_episode": cell["per_episode"] + report["per_episode"],
         }
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -241,6 +251,7 @@ def study_from_args(args: Any, command: str) -> int:
         bid_samples=args.bid_samples,
         rtc_horizon=args.rtc_horizon,
         rtc_method=args.rtc_method,
+        deadline_ms=args.deadline_ms,
         command=command,
     )
     unknown = [s for s in cfg.strategies if s not in STRATEGIES]

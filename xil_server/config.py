@@ -73,8 +73,15 @@ class ResNetEncoderConfig(Strict):
     type: Literal["resnet"] = "resnet"
     keys: tuple[str, ...] = Field(min_length=1)
     depth: Literal[18, 34] = 18
-    norm: Literal["group", "batch"] = "group"
+    # group: min(32, C // 4) groups; group16: C // 16 groups of 16 channels (the reference
+    # X-IL code's GroupNorm, for imported runs); batch: BatchNorm2d.
+    norm: Literal["group", "batch", "group16"] = "group"
     shared: bool = Field(False, description="one trunk for every camera")
+    per_camera_projection: bool = Field(
+        False,
+        description="one output Linear per camera (the reference X-IL code's), not one "
+        "shared by the cameras",
+    )
     film: bool = Field(
         False,
         description="FiLM-ResNet: condition each stage on the policy's language encoder",
@@ -103,6 +110,11 @@ class DP3EncoderConfig(_PointCloudBase):
 
     type: Literal["dp3"] = "dp3"
     widths: tuple[int, ...] = (64, 128, 256)
+    final_norm: bool = Field(
+        False,
+        description="a LayerNorm after the output Linear (the reference X-IL code's "
+        "PointMLPEncoder_Pool with use_final_layer_norm, for imported runs)",
+    )
 
 
 class PointAttentionEncoderConfig(_PointCloudBase):
@@ -273,8 +285,60 @@ class EncoderDecoderConfig(Strict):
     cross_attention: bool = False
 
 
+class ReferenceDecoderOnlyConfig(Strict):
+    """The reference X-IL code's decoder-only layout, so an imported run computes what it
+    computed there (docs/import.md). One causal stack of RMSNorm blocks (attention with
+    separate q/k/v, RMS-normed q and k per head; SwiGLU MLP), no AdaLN, over
+    ``[time, goal..., Linear(obs)..., Linear(noisy actions)]`` with one learned position
+    embedding over goal, obs and action tokens (none on the time token). ``time_embedding``
+    "none" is its behaviour-cloning form: no time token, and learned action queries in place of
+    the noisy actions. The backbone is the transformer's (n_heads, causal)."""
+
+    type: Literal["reference_decoder_only"] = "reference_decoder_only"
+    n_layers: int = Field(4, ge=1)
+    # beso: sinusoid of the level (log(sigma) / 4) -> Linear -> Mish -> Linear;
+    # ddpm: the same of level * level_scale (the integer timestep);
+    # rf: cos/sin features of 1000 t (256 of them) -> Linear -> SiLU -> Linear.
+    time_embedding: Literal["beso", "ddpm", "rf", "none"] = "beso"
+    level_scale: float = Field(1.0, gt=0)
+    goal_tokens: int = Field(
+        0, ge=0, description="the first obs tokens are goal tokens, already embedded"
+    )
+    pos_emb: bool = True
+    linear_output: bool = Field(True, description="False: Linear(D, 100) -> GELU -> Linear")
+    qk_norm: bool = True
+    bias: bool = Field(False, description="bias of the attention output and MLP output")
+
+
+class ReferenceEncoderDecoderConfig(Strict):
+    """The reference X-IL code's encoder-decoder with a context token and an AdaLN decoder
+    (``Noise_EncDec``, forward_type context_token, no use_ada_conditioning), for imported runs
+    (docs/import.md). The encoder (the same RMSNorm blocks as ``reference_decoder_only``) runs
+    over ``[time, goal..., Linear(obs)..., context token]`` each step, as the time token is
+    its input; its last output conditions every decoder block over the noisy action tokens
+    through AdaLN (``SiLU -> Linear(D, 6D)``: shift, scale, gate for attention and MLP;
+    ``x + gate * f(shift + norm(x) * scale)``). One learned position embedding covers goal,
+    obs and action tokens. The backbone is the transformer's (n_heads, causal)."""
+
+    type: Literal["reference_encoder_decoder"] = "reference_encoder_decoder"
+    encoder_layers: int = Field(4, ge=1)
+    decoder_layers: int = Field(6, ge=1)
+    time_embedding: Literal["beso", "rf"] = "beso"
+    level_scale: float = Field(1.0, gt=0)
+    goal_tokens: int = Field(
+        0, ge=0, description="the first obs tokens are goal tokens, already embedded"
+    )
+    linear_output: bool = Field(True, description="False: Linear(D, 100) -> GELU -> Linear")
+    qk_norm: bool = True
+    bias: bool = Field(False, description="bias of the attention output and MLP output")
+
+
 ArchitectureConfig = Annotated[
-    DecoderOnlyConfig | EncoderDecoderConfig, Field(discriminator="type")
+    DecoderOnlyConfig
+    | EncoderDecoderConfig
+    | ReferenceDecoderOnlyConfig
+    | ReferenceEncoderDecoderConfig,
+    Field(discriminator="type"),
 ]
 
 # --------------------------------------------------------------------------- heads
@@ -329,6 +393,10 @@ class DDPMConfig(Strict):
     # None: no clip). Near t = T the estimate divides by sqrt(alpha-bar) ~ 1e-3, so
     # clipping keeps the first steps well-conditioned.
     clip_sample: float | None = Field(1.0, gt=0)
+    # Round the betas to float32 before alpha-bar is formed, as the reference X-IL code
+    # stores them (torch float32): with epsilon prediction at few timesteps, 1/sqrt(ab_T)
+    # (83 at T = 4) turns that rounding into 1e-3 on the actions, so imported runs need it.
+    betas_float32: bool = False
 
     @model_validator(mode="after")
     def _check(self) -> DDPMConfig:

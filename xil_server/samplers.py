@@ -153,7 +153,10 @@ def ddpm_alphas_cumprod(cfg: DDPMConfig) -> np.ndarray:
         f = np.cos((np.arange(n + 1) / n + 0.008) / 1.008 * np.pi / 2) ** 2
         betas = 1 - f[1:] / f[:-1]
     # Capped at 0.999 (as in improved DDPM): for small T the rescaled linear betas exceed 1.
-    return np.cumprod(1 - np.minimum(betas, 0.999))
+    betas = np.minimum(betas, 0.999)
+    if cfg.betas_float32:
+        betas = betas.astype(np.float32).astype(np.float64)
+    return np.cumprod(1 - betas)
 
 
 def ddpm_timesteps(cfg: DDPMConfig, steps: int) -> np.ndarray:

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from clients.client import PolicyClient
 from clients.libero import suite as ls
 from clients.sim.runner import (
     Episode,
@@ -41,6 +42,11 @@ class SuiteConfig(RunOptions):
     tasks: str = ""  # e.g. "0,3-5"; "" = every task of the suite
     init_states: str = ""  # e.g. "0-9"; "" = all official init states
     horizon: int | None = None  # None: the suite's (ls.HORIZONS)
+    # Camera frames on the wire (xil eval --jpeg-quality Q / --png): "" raw, "png", "jpeg:Q".
+    image_encoding: str = ""
+
+    def client(self) -> PolicyClient:
+        return super().client().with_images(self.image_encoding)
 
     def task_list(self) -> list[ls.Task]:
         ls.check_suite(self.suite)

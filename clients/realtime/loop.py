@@ -88,6 +88,7 @@ class EpisodeServer:
                 steps=self.options.denoising_steps,
                 seed=seed,
                 instruction=self.episode.instruction,
+                deadline_ms=self.options.deadline_ms,
             ).actions
 
         with ThreadPoolExecutor(max_workers=n) as pool:
@@ -206,7 +207,10 @@ def run_realtime_episode(
     steps, success = 0, False
     obs = sim.reset(env, episode)
     with client.session(
-        episode.instruction, steps=options.denoising_steps, seed=episode.seed
+        episode.instruction,
+        steps=options.denoising_steps,
+        seed=episode.seed,
+        deadline_ms=options.deadline_ms,
     ) as session:
         server = EpisodeServer(client, session, episode, options)
         while steps < episode.horizon and not success:

@@ -51,6 +51,11 @@ class EvalConfig(RunOptions):
     # Depth cameras of a point cloud the model declares; None: the server's metadata
     # "pointcloud" (a PointCloudConfig as JSON) if it has one, else PointCloudConfig's default.
     pointcloud_cameras: list[str] | None = None
+    # Camera frames on the wire (xil eval --jpeg-quality Q / --png): "" raw, "png", "jpeg:Q".
+    image_encoding: str = ""
+
+    def client(self) -> PolicyClient:
+        return super().client().with_images(self.image_encoding)
 
     def episode_list(self) -> list[Episode]:
         return [

@@ -40,6 +40,9 @@ class RunOptions:
     server: str = "127.0.0.1:50051"
     model: str = ""
     denoising_steps: int | None = None
+    # A latency budget per chunk instead of a step count: the server picks the steps that fit
+    # its load (docs/wire.md, "Latency budgets"); the report gives the steps it ran.
+    deadline_ms: float | None = None
     execute: int | None = None  # actions executed per chunk; None = the whole chunk
     workers: int = 1  # episodes in parallel processes (with ``ray`` "local": Ray's CPUs)
     # xil eval --ray: episodes as Ray tasks (clients.sim.ray_workers); "local" starts a Ray
@@ -137,10 +140,14 @@ def run_episode(
     send_every_frame = client.info.obs_history > 1
     obs = sim.reset(env, episode)
     latencies: list[float] = []
+    steps_run: list[int] = []
     steps, success = 0, False
     with (
         client.session(
-            episode.instruction, steps=options.denoising_steps, seed=episode.seed
+            episode.instruction,
+            steps=options.denoising_steps,
+            seed=episode.seed,
+            deadline_ms=options.deadline_ms,
         ) as session,
         recording.open_episode(options, client.info, episode) as recorder,
     ):
@@ -150,6 +157,7 @@ def run_episode(
             chunk = session.step(obs)
             latencies.append((time.perf_counter() - start) * 1e3)
             assert chunk is not None
+            steps_run.append(chunk.denoising_steps)
             actions = chunk.actions[: options.execute or len(chunk.actions)]
             for i, action in enumerate(actions):
                 obs = sim.step(env, action.astype(np.float64))
@@ -162,7 +170,13 @@ def run_episode(
                 if send_every_frame and i < len(actions) - 1:  # the last one asks for a chunk
                     session.step(obs, predict=False)
         recorder.finish(success, steps)
-    return {**episode.label(), "success": success, "length": steps, "latencies_ms": latencies}
+    return {
+        **episode.label(),
+        "success": success,
+        "length": steps,
+        "latencies_ms": latencies,
+        "steps_run": steps_run,
+    }
 
 
 class _Envs:
@@ -298,6 +312,8 @@ def summarize(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     lengths = [e["length"] for e in episodes]
     won = [e["length"] for e in episodes if e["success"]]
     realtime = {"realtime": realtime_summary(episodes)} if _is_realtime(episodes) else {}
+    run = [n for e in episodes for n in e.get("steps_run", [])]
+    steps_run = {"steps_run": steps_summary(run)} if run else {}
     return {
         "success_rate": successes / max(1, len(episodes)),
         "successes": successes,
@@ -307,8 +323,14 @@ def summarize(episodes: list[dict[str, Any]]) -> dict[str, Any]:
         "mean_success_length": float(np.mean(won)) if won else math.nan,
         "latency_ms": percentiles(latencies),
         "requests": len(latencies),
+        **steps_run,
         **realtime,
     }
+
+
+def steps_summary(steps: list[int]) -> dict[str, float]:
+    """The denoising steps the server ran, over every chunk (a latency budget varies them)."""
+    return {"mean": float(np.mean(steps)), "min": min(steps), "max": max(steps)}
 
 
 def _is_realtime(episodes: list[dict[str, Any]]) -> bool:
@@ -326,7 +348,7 @@ def model_report(info: Any) -> dict[str, Any]:
 
 
 # Per-request lists: in the report's summary statistics, not in its per-episode rows.
-_REQUEST_LISTS = ("latencies_ms", "effective_latencies_ms")
+_REQUEST_LISTS = ("latencies_ms", "effective_latencies_ms", "steps_run")
 
 
 def per_episode(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -348,7 +370,11 @@ def episode_report(
     return {
         **summarize(episodes),
         **extra,
-        "denoising_steps": cfg.denoising_steps or info.default_denoising_steps,
+        # None with a budget: the server chose the steps, given under steps_run
+        "denoising_steps": None
+        if cfg.deadline_ms is not None
+        else cfg.denoising_steps or info.default_denoising_steps,
+        **({"deadline_ms": cfg.deadline_ms} if cfg.deadline_ms is not None else {}),
         "model": model_report(info),
         "observations": observations.to_dict(),
         "config": cfg.to_report(),
@@ -369,7 +395,7 @@ def print_summary(
     rows = [
         ("model", f"{report['model']['name']} ({report['model']['runtime']})"),
         *scope,
-        ("denoising steps", str(report["denoising_steps"])),
+        ("denoising steps", steps_text(report)),
         ("success rate", success_text(report)),
         *more,
         *(realtime_rows(report) if "realtime" in report else []),
@@ -381,6 +407,15 @@ def print_summary(
     width = max(len(k) for k, _ in rows)
     for key, value in rows:
         out(f"{key:<{width}}  {value}")
+
+
+def steps_text(report: dict[str, Any]) -> str:
+    """``"4"``, or with a latency budget ``"within 30 ms: 5.2 on average (3-8)"``."""
+    if report.get("deadline_ms") is None:
+        return str(report["denoising_steps"])
+    run = report.get("steps_run")
+    chosen = f": {run['mean']:.1f} on average ({run['min']}-{run['max']})" if run else ""
+    return f"within {report['deadline_ms']:g} ms{chosen}"
 
 
 def success_text(stats: dict[str, Any]) -> str:

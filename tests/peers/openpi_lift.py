@@ -46,6 +46,10 @@ def main() -> None:
     args = parser.parse_args()
 
     env = make_lift()  # first: the server closes a connection idle for its idle timeout
+    # One step before connecting: robosuite compiles its numba functions at their first call,
+    # which took longer than the idle timeout on a loaded machine.
+    env.reset()
+    env.step(np.zeros(env.action_dim))
     obs = env.reset()
     policy = websocket_client_policy.WebsocketClientPolicy(args.host, args.port, args.api_key)
     metadata = policy.get_server_metadata()

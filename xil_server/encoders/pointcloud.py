@@ -77,11 +77,13 @@ class DP3Encoder(_PointEncoder):
             width = out
         self.mlp = nn.Sequential(*layers)
         self.proj = nn.Linear(width, dim)
+        # The reference X-IL code normalizes the pooled token (final_norm); off by default.
+        self.final_norm: nn.Module = nn.LayerNorm(dim) if cfg.final_norm else nn.Identity()
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         points, b, t = self.points(obs)
         features = self.mlp(points).max(dim=1).values  # max-pool over points: order-free
-        return self.proj(features).view(b, t, -1)
+        return self.final_norm(self.proj(features)).view(b, t, -1)
 
 
 class PointAttentionEncoder(_PointEncoder):

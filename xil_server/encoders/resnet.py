@@ -30,6 +30,8 @@ _IMAGENET_STD = (0.229, 0.224, 0.225)
 def norm_layer(kind: str, channels: int) -> nn.Module:
     if kind == "group":
         return nn.GroupNorm(min(32, channels // 4), channels)
+    if kind == "group16":  # groups of 16 channels, as the reference X-IL code's ResNet
+        return nn.GroupNorm(channels // 16, channels)
     return nn.BatchNorm2d(channels)
 
 
@@ -136,7 +138,13 @@ class ResNetEncoder(ObservationEncoder):
         self.trunks = nn.ModuleList(ResNetTrunk(cfg.depth, cfg.norm) for _ in range(n_trunks))
         # One FiLM per trunk: a camera's trunk learns its own response to the instruction.
         self.films = nn.ModuleList(FiLM(dim) for _ in range(n_trunks)) if cfg.film else None
-        self.proj = nn.Linear(ResNetTrunk.out_dim, dim)
+        # One Linear for every camera, or (per_camera_projection) one per camera.
+        self.proj = nn.Linear(ResNetTrunk.out_dim, dim) if not cfg.per_camera_projection else None
+        self.projs = (
+            nn.ModuleList(nn.Linear(ResNetTrunk.out_dim, dim) for _ in self.keys)
+            if cfg.per_camera_projection
+            else None
+        )
         self.register_buffer(
             "mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False
         )
@@ -155,6 +163,8 @@ class ResNetEncoder(ObservationEncoder):
             if self.films is not None:  # the language embedding (B, D), once per frame
                 film, cond = self.films[j], obs[LANGUAGE_KEY].float().repeat_interleave(t, dim=0)
             features = self.trunks[j]((x - self.mean) / self.std, film, cond)
-            tokens.append(self.proj(features).view(b, t, -1))
+            proj = self.proj if self.projs is None else self.projs[i]
+            assert proj is not None
+            tokens.append(proj(features).view(b, t, -1))
         # (B, T, n_cameras, D) -> (B, T * n_cameras, D)
         return torch.stack(tokens, dim=2).flatten(1, 2)

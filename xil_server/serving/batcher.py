@@ -59,6 +59,7 @@ import numpy as np
 
 from xil_server.rtc import Prefix
 from xil_server.runtime.engine import PolicyEngine
+from xil_server.serving.budget import StepLatency
 from xil_server.serving.metrics import Metrics
 from xil_server.serving.validation import RequestError
 from xil_server.stepping import Flight
@@ -138,6 +139,10 @@ class Batcher:
         self._inference_time = metrics.child(metrics.latency, name, "inference")
         self._batch_size = metrics.child(metrics.batch_size, name)
         self._nonfinite = metrics.child(metrics.nonfinite, name)
+        # What requests with a latency budget are planned with (budget.py): set by the
+        # model's warm-up (ModelHandle.calibrate), then fed by every model call.
+        self.latency: StepLatency | None = None
+        self._flying = 0  # rows in the flight being stepped (step mode), for plan_rows
         self.restarts = 0
         self.thread = threading.Thread(target=self._supervise, name=f"batcher-{name}", daemon=True)
         self.thread.start()
@@ -176,6 +181,8 @@ class Batcher:
                 return job.future
         try:
             self._inline.inc()
+            if self.latency is not None:
+                self.latency.observe_wait(0.0)
             if self.mode == "step":
                 self._fly(own=job)
             else:
@@ -192,6 +199,14 @@ class Batcher:
                 f"deadline passed while model {self.name!r} ran the request",
             )
         return job.future
+
+    def plan_rows(self) -> int:
+        """The rows a request arriving now will share a model call with, itself included:
+        under step-level batching the rows in flight and the queued ones; per request, the
+        queued ones (a batch is one step count: an upper bound)."""
+        with self._cond:
+            flying = self._flying + self._parked_rows() if self.mode == "step" else 0
+            return flying + self._queued + 1
 
     def busy(self) -> bool:
         """A model call is running (a batch of the worker's, or an inline request)."""
@@ -320,6 +335,7 @@ class Batcher:
         pending = [] if own is None else [own]
         first = own is None and flight is None  # a new flight from the queue may fill first
         while True:
+            round_start = time.perf_counter()
             if own is not None and own.future.done() and self._park(flight):
                 return
             room = self.max_batch_size - len(pending) - (len(flight) if flight else 0)
@@ -343,7 +359,11 @@ class Batcher:
                 self._in_hand = []
                 return
             self._in_hand = self._flight_jobs(flight)
+            rows = len(flight)
             flight = self._land(self._step(self._expire(flight)))
+            if self.latency is not None:
+                # The whole round, boarding to landing: what a row waits per step of its plan.
+                self.latency.observe_step(rows, time.perf_counter() - round_start)
 
     def _parked_rows(self) -> int:
         return len(self._parked) if self._parked is not None else 0
@@ -390,10 +410,13 @@ class Batcher:
         now = time.perf_counter()
         for job in jobs:
             job.started = now
-        return self.engine.board(
+        flight = self.engine.board(
             obs, [j.steps for j in jobs], [j.rng for j in jobs], jobs,
             [j.instruction for j in jobs],
         )  # fmt: skip
+        if self.latency is not None:
+            self.latency.observe_fixed(len(jobs), time.perf_counter() - now)
+        return flight
 
     def _step(self, flight: Flight | None) -> Flight | None:
         """One step of every row; if the call fails, each row again alone."""
@@ -403,6 +426,7 @@ class Batcher:
         return self._row_by_row(self._advance, flight, self._flight_jobs(flight), rows)
 
     def _advance(self, flight: Flight) -> Flight:
+        self._flying = len(flight)
         stepped = self.engine.advance(flight)
         self._batch_size.observe(len(flight))
         return stepped
@@ -470,6 +494,8 @@ class Batcher:
             for s in seconds:
                 self._inference_time.observe(s)
             self._deliver_rows(jobs, actions, [s * 1e3 for s in seconds], len(flight))
+        if not rest:
+            self._flying = 0
         return rest
 
     @staticmethod
@@ -488,6 +514,8 @@ class Batcher:
                                        "deadline passed in the queue"))  # fmt: skip
                 continue
             self._queue_time.observe(now - job.enqueued)
+            if self.latency is not None:
+                self.latency.observe_wait(now - job.enqueued)
             live.append(job)
         return live
 
@@ -521,6 +549,8 @@ class Batcher:
         # plain sample (its guidance weights are 0).
         prefixes = [j.prefix for j in jobs] if any(j.prefix is not None for j in jobs) else None
         pred = self.engine.predict(obs, steps, [j.rng for j in jobs], instructions, prefixes)
+        if self.latency is not None:
+            self.latency.observe_call(len(jobs), steps, pred.inference_ms / 1e3)
         self._inference_time.observe(pred.inference_ms / 1e3)
         self._batch_size.observe(len(jobs))
         return pred.actions, pred.inference_ms

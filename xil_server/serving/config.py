@@ -99,7 +99,7 @@ DEFAULT_OPENPI_KEYS: dict[str, str] = {
     "observation/state": "robot0_proprio-state",
 }
 # Keys of an openpi observation message that are not observations (docs/wire.md).
-OPENPI_REQUEST_KEYS = ("prompt", "denoising_steps", "seed", "reset")
+OPENPI_REQUEST_KEYS = ("prompt", "denoising_steps", "deadline_ms", "seed", "reset")
 
 
 class OpenpiConfig(Strict):
@@ -235,6 +235,13 @@ class ServerConfig(Strict):
     metrics_port: int | None = Field(None, ge=0, le=65535, description="Prometheus /metrics")
     metrics_host: str = "127.0.0.1"
     drain_s: float = Field(10.0, ge=0, description="grace period for in-flight work on SIGTERM")
+    deadline_margin: float = Field(
+        0.8,
+        gt=0,
+        le=1,
+        description="a request with deadline_ms is planned to take at most this share of its "
+        "budget (the rest absorbs the model calls' spread); docs/wire.md, latency budgets",
+    )
     max_connection_age_s: float | None = Field(
         300.0,
         gt=0,

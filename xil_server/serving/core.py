@@ -31,6 +31,7 @@ from xil_server.rtc import GUIDANCE_BETA, Prefix
 from xil_server.runtime.engine import PolicyEngine, example_observations
 from xil_server.samplers import StepRangeError
 from xil_server.serving.batcher import Batcher, Job, wait_result
+from xil_server.serving.budget import Budget, Steps, calibrate
 from xil_server.serving.calls import Limit, RateLimitedLog, Watchdog, first_message, parse
 from xil_server.serving.config import ServerConfig
 from xil_server.serving.metrics import Metrics
@@ -110,10 +111,14 @@ class Answer:
 class ModelHandle:
     """One loaded model: its engine, its batching worker and its cached PolicyInfo."""
 
-    def __init__(self, name: str, engine: PolicyEngine, batcher: Batcher) -> None:
+    def __init__(
+        self, name: str, engine: PolicyEngine, batcher: Batcher, deadline_margin: float = 0.8
+    ) -> None:
         self.name = name
         self.engine = engine
         self.batcher = batcher
+        self.deadline_margin = deadline_margin
+        self._misses = batcher.metrics.child(batcher.metrics.deadline_misses, name)
         self.info = self._info()
 
     def _info(self) -> pb.PolicyInfo:
@@ -156,29 +161,58 @@ class ModelHandle:
             raise invalid(f"model {self.name!r}: {err}") from None
         return instruction
 
-    def check_steps(self, steps: int | None) -> int:
+    def check_steps(self, steps: Steps) -> int | Budget:
+        """A step count checked against the model's range (None: its default), or the
+        budget as it is (its step count is chosen when the request runs)."""
+        if isinstance(steps, Budget):
+            return steps
         try:
             return self.engine.steps.check(steps)
         except StepRangeError as err:
             raise RequestError(grpc.StatusCode.OUT_OF_RANGE, str(err)) from None
 
+    def plan(self, budget: Budget) -> tuple[int, float]:
+        """The step count a request with ``budget`` gets at the model's load now, and the
+        time it is predicted to take (0: no prediction yet)."""
+        latency = self.batcher.latency
+        if latency is None:  # not warmed up yet (a server answers only once it is)
+            return self.engine.steps.min, 0.0
+        rows = self.batcher.plan_rows()
+        n = latency.choose(budget, rows, self.engine.steps, self.deadline_margin)
+        return n, latency.predict(n, rows)
+
+    def calibrate(self) -> None:
+        """Measure the step-latency model that latency budgets are planned with."""
+        self.batcher.latency = calibrate(self.engine, self.batcher.max_batch_size)
+
     def run(
         self,
         window: dict[str, np.ndarray],
-        steps: int | None,
+        steps: Steps,
         rng: np.random.Generator,
         caller: Caller,
         instruction: str = "",
         prefix: Prefix | None = None,
     ) -> Answer:
         """Queue one request and wait for it, within the caller's deadline and while it is
-        there (a cancel or a passed deadline also cancels the queued job)."""
-        steps = self.check_steps(steps)
+        there (a cancel or a passed deadline also cancels the queued job). A latency budget
+        becomes the step count that fits it now; an answer later than the budget is still
+        given, and counted (xil_deadline_misses_total)."""
+        start = time.monotonic()
+        checked = self.check_steps(steps)
+        budget = checked if isinstance(checked, Budget) else None
+        n_steps, predicted = self.plan(checked) if isinstance(checked, Budget) else (checked, 0)
         instruction = self.check_instruction(instruction)
         job = Job(
-            window, steps, rng, caller.deadline, instruction, prefix=prefix, alive=caller.alive
+            window, n_steps, rng, caller.deadline, instruction, prefix=prefix, alive=caller.alive
         )
         result = wait_result(self.batcher.submit(job), caller.deadline, caller.alive, self.name)
+        if budget is not None:
+            took = time.monotonic() - start
+            if self.batcher.latency is not None:
+                self.batcher.latency.record(predicted, took)
+            if took > budget.seconds:
+                self._misses.inc()
         return Answer(result.actions, job.steps, result.inference_ms)
 
     def warm_up(self) -> None:
@@ -195,6 +229,7 @@ class ModelHandle:
             ) from None
         if not np.isfinite(answer.actions).all():  # the batcher refuses these
             raise CheckpointError(f"model {self.name!r}: the warm-up actions are not finite")
+        self.calibrate()
 
 
 def request_limit(models: Iterable[ModelHandle], rows: int = 1) -> int:
@@ -377,7 +412,7 @@ class InferenceCore:
         model: str,
         observations: Mapping[str, Received],
         caller: Caller,
-        steps: int | None = None,
+        steps: Steps = None,
         seed: int | None = None,
         instruction: str = "",
         *,

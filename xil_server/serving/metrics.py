@@ -73,6 +73,12 @@ class Metrics:
             ["model"],
             registry=self.registry,
         )
+        self.deadline_misses = Counter(
+            "xil_deadline_misses_total",
+            "Requests with a latency budget (deadline_ms) answered after it had passed",
+            ["model"],
+            registry=self.registry,
+        )
         self.worker_restarts = Counter(
             "xil_batcher_restarts_total", "Batching worker restarts after a failure", ["model"],
             registry=self.registry,

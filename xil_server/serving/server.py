@@ -136,7 +136,7 @@ class PolicyServer:
             on_health,
             batching.mode,
         )
-        return ModelHandle(name, engine, batcher)
+        return ModelHandle(name, engine, batcher, self.config.deadline_margin)
 
     def _interceptors(self) -> list[grpc.ServerInterceptor]:
         # Health checks need no token: stalled ones are bounded like PolicyService calls,

@@ -12,6 +12,7 @@ import grpc
 import numpy as np
 
 from xil.v1 import policy_pb2 as pb
+from xil_server.serving.budget import Steps, steps_of
 from xil_server.serving.calls import cancel
 from xil_server.serving.validation import RequestError, echo, invalid
 
@@ -65,7 +66,7 @@ class Session:
 
     def merged_options(
         self, frame_options: pb.RequestOptions, frame_index: int
-    ) -> tuple[int | None, np.random.Generator]:
+    ) -> tuple[Steps, np.random.Generator]:
         """Steps and generator for the chunk at ``frame_index``: the frame's options
         override the episode's. A frame's own seed seeds that chunk alone; an episode seed
         gives each chunk :func:`chunk_generator` (seed, frame_index)."""
@@ -74,10 +75,11 @@ class Session:
                 f"frame options.model {echo(frame_options.model)} differs from the session's "
                 f"model {self.model!r}: a session serves one model (send a reset to change it)"
             )
-        steps = None
-        for opts in (self.options, frame_options):
-            if opts.HasField("denoising_steps"):
-                steps = opts.denoising_steps
+        steps: Steps = None
+        for opts, where in ((self.options, "reset.options"), (frame_options, "frame.options")):
+            asked = steps_of(opts, where)
+            if asked is not None:  # a step count or a budget: the frame's wins
+                steps = asked
         if frame_options.HasField("seed"):
             return steps, np.random.default_rng(frame_options.seed)
         if self.options.HasField("seed"):

@@ -8,8 +8,16 @@ user's view; the wire layout below is what ``tritonclient.grpc`` sends and reads
   Data in ``raw_input_contents`` (one entry per input, in input order) or in each input's
   typed ``contents`` field, never both. ``B`` is at most ``batching.max_batch_size``: a
   request is at most one batch.
+* Camera frames (uint8 (H, W, 1 or 3) observations) may travel encoded instead: a ``BYTES``
+  input of shape ``[B]`` (or ``[B, 1]``) with a history of 1, ``[B, T]`` otherwise, each
+  element one JPEG or PNG file (told apart by its signature), 4-byte little-endian length
+  prefixed in ``raw_input_contents`` (as ``tritonclient`` serializes BYTES) or one per entry of
+  ``bytes_contents``; the model's metadata still declares the decoded ``UINT8 [-1, H, W, C]``,
+  which each file's header must match (``xil.images`` reads it before decoding).
 * Output: ``actions``, FP32 ``[B, chunk_length, action_dim]`` in ``raw_output_contents``.
-* Request parameters: ``denoising_steps`` (int), ``seed`` (int: row ``i`` draws its noise from
+* Request parameters: ``denoising_steps`` (int) or ``deadline_ms`` (double or int: a latency
+  budget, :mod:`xil_server.serving.budget`; the response's ``denoising_steps`` parameter says
+  what ran), ``seed`` (int: row ``i`` draws its noise from
   ``seed + i``, so a one-row request equals ``Predict`` with that seed), ``instruction``
   (string); Triton's ``timeout`` (microseconds) bounds the request like a deadline and
   ``priority`` is accepted and ignored (one queue per model). Anything else is refused.
@@ -35,9 +43,10 @@ import grpc
 import numpy as np
 from grpc_health.v1 import health, health_pb2
 
-from xil import tensors
+from xil import images, tensors
 from xil.inference import open_inference_grpc_pb2 as oip
 from xil_server import __version__
+from xil_server.serving.budget import Steps, either
 from xil_server.serving.calls import Methods, raw_handlers
 from xil_server.serving.core import (
     Answer,
@@ -73,7 +82,9 @@ DATATYPES: dict[str, np.dtype] = {
         ("FP64", "f8"),
     )
 }
-KNOWN = (*DATATYPES, "BF16", "BYTES")  # BF16 and BYTES exist, but no observation takes them
+KNOWN = (*DATATYPES, "BF16", "BYTES")  # BF16 exists, but no observation takes it; BYTES: images
+ENCODED = "BYTES"  # the datatype of encoded camera frames
+LENGTH = 4  # bytes of the little-endian length before each BYTES element in raw contents
 # Where each datatype's values travel outside raw_input_contents, and the field's own type
 # (narrower datatypes share a wider field; FP16 has none: raw only).
 TYPED: dict[str, tuple[str, str]] = {
@@ -104,6 +115,7 @@ class InputSpec:
     datatype: str
     row: tuple[int, ...]  # one row's shape: (T, *frame), or *frame with a history of 1
     also: tuple[int, ...] | None = None  # (1, *frame), also taken with a history of 1
+    image: tuple[int, ...] | None = None  # a camera frame's (H, W, C): BYTES taken too
 
     @property
     def shape(self) -> list[int]:
@@ -115,12 +127,12 @@ class InputSpec:
 
 def input_specs(handle: ModelHandle) -> list[InputSpec]:
     history = handle.engine.config.obs_history
-    return [
-        InputSpec(o.name, datatype_of(o.dtype), o.shape, (1, *o.shape))
-        if history == 1
-        else InputSpec(o.name, datatype_of(o.dtype), (history, *o.shape))
-        for o in handle.engine.spec.observations
-    ]
+    specs = []
+    for o in handle.engine.spec.observations:
+        image = o.shape if images.encodable(np.dtype(o.dtype), o.shape) else None
+        row, also = (o.shape, (1, *o.shape)) if history == 1 else ((history, *o.shape), None)
+        specs.append(InputSpec(o.name, datatype_of(o.dtype), row, also, image))
+    return specs
 
 
 # --------------------------------------------------------------------------- parameters
@@ -128,7 +140,7 @@ def input_specs(handle: ModelHandle) -> list[InputSpec]:
 
 @dataclass(frozen=True)
 class Options:
-    steps: int | None = None
+    steps: Steps = None
     seed: int | None = None
     instruction: str = ""
     timeout_s: float | None = None
@@ -142,7 +154,7 @@ def _value(name: str, param: oip.InferParameter, kinds: tuple[str, ...]) -> Any:
 
 
 INTEGER = ("int64_param", "uint64_param")
-MAX_PARAMETERS = 5  # denoising_steps, seed, instruction, timeout, priority
+MAX_PARAMETERS = 6  # denoising_steps, deadline_ms, seed, instruction, timeout, priority
 
 
 def options(params: Mapping[str, oip.InferParameter], rows: int) -> Options:
@@ -151,10 +163,13 @@ def options(params: Mapping[str, oip.InferParameter], rows: int) -> Options:
     if len(params) > MAX_PARAMETERS:  # counted before any is looked at
         raise invalid(f"{len(params)} parameters: ModelInfer takes at most {MAX_PARAMETERS}")
     steps = seed = timeout_s = None
+    deadline_ms: float | None = None
     instruction = ""
     for name, param in params.items():
         if name == "denoising_steps":
             steps = int(_value(name, param, INTEGER))
+        elif name == "deadline_ms":
+            deadline_ms = float(_value(name, param, ("double_param", *INTEGER)))
         elif name == "seed":
             seed = int(_value(name, param, INTEGER))
             if seed < 0 or seed + rows - 1 > UINT64_MAX:
@@ -179,10 +194,10 @@ def options(params: Mapping[str, oip.InferParameter], rows: int) -> Options:
             )
         else:
             raise invalid(
-                f"unknown parameter {echo(name)}; ModelInfer takes denoising_steps, seed, "
-                "instruction (and Triton's timeout, priority)"
+                f"unknown parameter {echo(name)}; ModelInfer takes denoising_steps, "
+                "deadline_ms, seed, instruction (and Triton's timeout, priority)"
             )
-    return Options(steps, seed, instruction, timeout_s)
+    return Options(either(steps, deadline_ms, "the parameters"), seed, instruction, timeout_s)
 
 
 # --------------------------------------------------------------------------- inputs
@@ -245,11 +260,13 @@ def _array(
 ) -> np.ndarray:
     """One input, [B, *row], as sent (its values are checked row by row by infer)."""
     name, datatype = tensor.name, tensor.datatype
-    if datatype != spec.datatype:
+    encoded = datatype == ENCODED and spec.image is not None
+    if datatype != spec.datatype and not encoded:
         known = "" if datatype in KNOWN else f"; {echo(datatype)} is no datatype of the protocol"
+        also = f", or {ENCODED} [-1] for JPEG / PNG files" if spec.image else ""
         raise invalid(
             f"input {name!r} has datatype {echo(datatype)}, expected {spec.datatype} "
-            f"(shape {spec.shape}{known})"
+            f"(shape {spec.shape}{also}{known})"
         )
     if tensor.parameters:
         key = next(iter(tensor.parameters))
@@ -270,6 +287,8 @@ def _array(
         raise invalid(f"input {name!r} holds 0 rows: send at least one")
     what = f"input {name!r}"
     try:
+        if encoded:
+            return _images(tensor, raw, spec, shape, max_elements)
         tensors.check_shape(shape, what, max_rows * max_elements)
         if shape[1:] not in (spec.row, spec.also):
             also = f" or {[-1, *spec.also]}" if spec.also else ""
@@ -281,6 +300,80 @@ def _array(
         raise RequestError(grpc.StatusCode.RESOURCE_EXHAUSTED, str(err)) from None
     except tensors.TensorError as err:
         raise invalid(str(err)) from None
+
+
+def _images(
+    tensor: oip.ModelInferRequest.InferInputTensor,
+    raw: bytes | None,
+    spec: InputSpec,
+    shape: tuple[int, ...],
+    max_elements: int,
+) -> np.ndarray:
+    """A BYTES input of encoded camera frames, decoded: [B, *row] uint8. Each file's header
+    is checked against the model's frame before that file is decoded."""
+    assert spec.image is not None
+    name, lead = tensor.name, spec.row[: -len(spec.image)]  # () or (T,)
+    shapes = [lead] + ([(1,)] if spec.also else [])
+    if shape[1:] not in shapes:
+        taken = " or ".join(str([-1, *s]) for s in shapes)
+        raise invalid(
+            f"input {name!r} is {ENCODED} (one JPEG / PNG file per frame): shape {list(shape)}, "
+            f"expected {taken}; each file decodes to UINT8 {list(spec.image)}"
+        )
+    count = int(np.prod(shape))
+    files = _elements(tensor, raw, count) if raw is not None else _typed_bytes(tensor, count)
+    frames = []
+    for i, data in enumerate(files):
+        where = f"input {name!r} element {i}"
+        encoding = images.sniff(data)
+        if encoding is None:
+            raise invalid(f"{where}: neither a JPEG nor a PNG file (it begins {data[:8]!r})")
+        frames.append(images.EncodedImage(encoding, spec.image, data).decode(where, max_elements))
+    return np.stack(frames).reshape(*shape[:1], *spec.row)
+
+
+def _elements(
+    tensor: oip.ModelInferRequest.InferInputTensor, raw: bytes, count: int
+) -> list[bytes]:
+    """The ``count`` elements of a BYTES input's raw contents: each a 4-byte little-endian
+    length, then that many bytes, nothing after the last."""
+    out: list[bytes] = []
+    at = 0
+    view = memoryview(raw)
+    while at < len(raw) and len(out) < count:
+        if at + LENGTH > len(raw):
+            break
+        size = int.from_bytes(view[at : at + LENGTH], "little")
+        at += LENGTH
+        if at + size > len(raw):
+            raise invalid(
+                f"input {tensor.name!r} element {len(out)}: its length prefix says {size} "
+                f"bytes, {len(raw) - at} remain in raw_input_contents"
+            )
+        out.append(bytes(view[at : at + size]))
+        at += size
+    if len(out) != count or at != len(raw):
+        raise invalid(
+            f"input {tensor.name!r}: raw_input_contents holds {len(out)} length-prefixed "
+            f"element(s) and {len(raw) - at} bytes more; its shape needs {count} elements "
+            f"({LENGTH}-byte little-endian length, then the file, each)"
+        )
+    return out
+
+
+def _typed_bytes(tensor: oip.ModelInferRequest.InferInputTensor, count: int) -> list[bytes]:
+    others = [f.name for f, _ in tensor.contents.ListFields() if f.name != "bytes_contents"]
+    if others:
+        raise invalid(
+            f"input {tensor.name!r} is {ENCODED}: its files go in bytes_contents, not {others[0]}"
+        )
+    files = list(tensor.contents.bytes_contents)
+    if len(files) != count:
+        raise invalid(
+            f"input {tensor.name!r}: {len(files)} bytes_contents for shape "
+            f"{list(tensor.shape)} ({count} files expected)"
+        )
+    return files
 
 
 def decode_inputs(
@@ -454,6 +547,7 @@ class OpenInferenceDoor:
         steps = f"{info.min_denoising_steps} to {info.max_denoising_steps}"
         out = {
             "parameter.denoising_steps": f"int64_param: {steps} (default {info.default_denoising_steps})",
+            "parameter.deadline_ms": "double_param > 0: a latency budget instead of denoising_steps",
             "parameter.seed": "int64_param >= 0: row i draws its noise from seed + i; unset: fresh noise",
             "parameter.instruction": "string_param: the task instruction (language-conditioned models)",
             "parameter.timeout": "int64_param: microseconds, the request's deadline",
@@ -464,6 +558,11 @@ class OpenInferenceDoor:
             "action_high": f"{info.action_high:g}",
             "components": json.dumps(dict(info.components)),
         }  # fmt: skip
+        encodable = [s.name for s in input_specs(handle) if s.image]
+        if encodable:
+            out["encoded_inputs"] = (
+                f"{', '.join(encodable)}: also {ENCODED}, one JPEG or PNG file per frame"
+            )
         out.update(info.metadata)
         return out
 
@@ -482,14 +581,19 @@ class OpenInferenceDoor:
             caller = Caller(min(limit, caller.deadline or limit), caller.alive)
         answers = self.rows(handle.name, inputs, rows, caller, opts)
         actions = np.stack([a.actions for a in answers]).astype("<f4", copy=False)  # (B, H, D)
+        parameters = {
+            "denoising_steps": oip.InferParameter(int64_param=answers[0].denoising_steps),
+            "inference_ms": oip.InferParameter(double_param=max(a.inference_ms for a in answers)),
+        }
+        steps = [a.denoising_steps for a in answers]
+        if len(set(steps)) > 1:  # a budget is planned per row, each at the load it met
+            per_row = ",".join(map(str, steps))
+            parameters["denoising_steps_per_row"] = oip.InferParameter(string_param=per_row)
         return oip.ModelInferResponse(
             model_name=handle.name,
             model_version=handle.info.version,
             id=request.id,
-            parameters={
-                "denoising_steps": oip.InferParameter(int64_param=answers[0].denoising_steps),
-                "inference_ms": oip.InferParameter(double_param=max(a.inference_ms for a in answers)),
-            },
+            parameters=parameters,
             outputs=[oip.ModelInferResponse.InferOutputTensor(name=OUTPUT, datatype="FP32", shape=actions.shape)],
             raw_output_contents=[actions.tobytes()],
         )  # fmt: skip

@@ -14,7 +14,9 @@ Every request goes through :meth:`InferenceCore.infer` on a bounded thread pool,
 event loop: the batchers, limits, drain and metrics are the ones gRPC uses.
 
 Observations (``docs/wire.md``): the model's own keys, or openpi names through the configured
-key map (each names one model key); ``prompt`` is the instruction, ``denoising_steps`` and
+key map (each names one model key), each an array or, for a uint8 camera frame, a JPEG or
+PNG file in an ``__image__`` map (:mod:`xil.msgpack_arrays`); ``prompt`` is the instruction,
+``denoising_steps`` or ``deadline_ms`` (a latency budget, :mod:`xil_server.serving.budget`) and
 ``seed`` the options, ``reset`` clears the connection's history. With an observation history
 T > 1 a message holds either whole windows (T, *frame), as ``Predict`` takes them, or one
 frame per key, which joins the connection's last T frames (the first repeated until there
@@ -52,9 +54,10 @@ from websockets.http11 import Request, Response
 from websockets.protocol import State
 from websockets.typing import Origin
 
-from xil import msgpack_arrays
+from xil import images, msgpack_arrays
 from xil.tensors import TensorError, TensorTooLarge
 from xil_server.serving.auth import accepted
+from xil_server.serving.budget import Steps, either
 from xil_server.serving.calls import RateLimitedLog
 from xil_server.serving.config import OPENPI_REQUEST_KEYS, ConfigError, OpenpiConfig
 from xil_server.serving.core import Caller, InferenceCore, ModelHandle
@@ -90,7 +93,7 @@ class OpenpiRequest:
 
     observations: dict[str, np.ndarray]
     instruction: str
-    steps: int | None
+    steps: Steps
     seed: int | None
     reset: bool
 
@@ -139,21 +142,30 @@ def _integer(value: Any, key: str, low: int, high: int) -> int:
     return int(value)
 
 
-def _options(message: dict[Any, Any]) -> tuple[str, int | None, int | None, bool]:
-    """``prompt``, ``denoising_steps``, ``seed`` and ``reset`` of one message (checked)."""
+def _options(message: dict[Any, Any]) -> tuple[str, Steps, int | None, bool]:
+    """``prompt``, ``denoising_steps`` or ``deadline_ms``, ``seed`` and ``reset`` of one
+    message (checked)."""
     prompt = message.get("prompt", "")
     if not isinstance(prompt, str):
         raise invalid(f"'prompt' is a {type(prompt).__name__}, expected a string (the instruction)")
     steps = message.get("denoising_steps")
     if steps is not None:  # its range is the model's: checked where Predict checks it
         steps = _integer(steps, "denoising_steps", -(2**63), 2**63 - 1)
+    deadline_ms = message.get("deadline_ms")
+    if deadline_ms is not None and (
+        isinstance(deadline_ms, bool) or not isinstance(deadline_ms, int | float | np.number)
+    ):
+        raise invalid(
+            f"'deadline_ms' is a {type(deadline_ms).__name__}, expected a number (milliseconds)"
+        )
+    asked = either(steps, None if deadline_ms is None else float(deadline_ms), "the message")
     seed = message.get("seed")
     if seed is not None:
         seed = _integer(seed, "seed", 0, MAX_SEED)
     reset = message.get("reset", False)
     if not isinstance(reset, bool | np.bool_):
         raise invalid(f"'reset' is a {type(reset).__name__}, expected a boolean")
-    return prompt, steps, seed, bool(reset)
+    return prompt, asked, seed, bool(reset)
 
 
 def _unknown_keys(
@@ -172,7 +184,8 @@ def _unknown_keys(
 def parse_request(message: Any, names: tuple[str, ...], key_map: dict[str, str]) -> OpenpiRequest:
     """One decoded msgpack message -> the model's observations (keys translated through
     ``key_map``, the model's own ``names`` as they are) and the options. Refuses anything
-    that is not a map of string keys to numpy arrays (numpy scalars: 0-d arrays)."""
+    that is not a map of string keys to numpy arrays (numpy scalars: 0-d arrays; an encoded
+    frame, ``xil.images``, is decoded here, so only those of the model's keys ever are)."""
     if not isinstance(message, dict):
         raise invalid(f"the message is a msgpack {type(message).__name__}, expected a map")
     instruction, steps, seed, reset = _options(message)
@@ -195,6 +208,11 @@ def parse_request(message: Any, names: tuple[str, ...], key_map: dict[str, str])
             raise invalid(f"observation {ours!r} is sent twice: as {sent_as[ours]!r} and {key!r}")
         if isinstance(value, np.generic):
             value = np.asarray(value)
+        elif isinstance(value, images.EncodedImage):  # checked by its header when unpacked
+            try:
+                value = value.decode(f"observation {ours!r}")
+            except TensorError as err:
+                raise invalid(str(err)) from None
         if not isinstance(value, np.ndarray):
             raise invalid(
                 f"observation {echo(key)} is a {type(value).__name__}: send a numpy array "

@@ -13,6 +13,7 @@ import grpc
 
 from xil import tensors
 from xil.v1 import policy_pb2 as pb
+from xil_server.serving.budget import steps_of
 from xil_server.serving.calls import parse, raw_handlers
 from xil_server.serving.core import SERVICE_NAME, Answer, Caller, InferenceCore, ModelHandle
 from xil_server.serving.sessions import Session
@@ -71,7 +72,7 @@ class PolicyDoor:
             opts.model,
             request.observations,
             Caller.of(context),
-            steps=opts.denoising_steps if opts.HasField("denoising_steps") else None,
+            steps=steps_of(opts),
             seed=opts.seed if opts.HasField("seed") else None,
             instruction=request.instruction,
             prefix=request.prefix if request.HasField("prefix") else None,
@@ -150,6 +151,7 @@ class _Stream:
             new = self.core.model(reset.options.model)
             # Refused at the reset, not at every frame; a refused reset changes nothing.
             new.check_instruction(reset.instruction)
+            steps_of(reset.options, "reset.options")  # both a step count and a budget
             session = Session(new.engine.config.obs_history, new.name)
             session.reset(reset.instruction, reset.options, reset.start_frame_index)
             self.handle, self.session = new, session
