@@ -255,8 +255,31 @@ class XLSTMConfig(Strict):
     dropout: float = Field(0.0, ge=0.0, lt=1.0)
 
 
+class XLSTMLargeConfig(Strict):
+    """The mLSTM layer of xLSTM 7B (the ``xlstm`` package's ``xLSTMLarge``, the reference X-IL
+    code's ``agents.backbones.xlstm``), always causal: separate q/k/v Linears (q and k of
+    ``qk_dim_factor * dim``, v of ``v_dim_factor * dim``), soft-capped input and forget gates
+    (``cap * tanh(x / cap)``), the mLSTM cell in its parallel form, a per-head layer norm and
+    a sigmoid output gate, then an output Linear; no convolution, no up-projection. Imported
+    reference runs use it (docs/import.md); it is a mixer like any other.
+
+    Size: ``(2 * qk_dim_factor + 2 * v_dim_factor + v_dim_factor) * dim**2`` plus the gates;
+    at the defaults 3.5 ``dim**2`` (the Transformer's 4 ``dim**2``). ``n_heads`` split both
+    the q/k and the v widths.
+    """
+
+    type: Literal["xlstm_large"] = "xlstm_large"
+    n_heads: int = Field(4, gt=0, description="mLSTM heads over the q/k and v widths")
+    qk_dim_factor: float = Field(0.5, gt=0, description="q/k width = qk_dim_factor * dim")
+    v_dim_factor: float = Field(1.0, gt=0, description="v width = v_dim_factor * dim")
+    gate_soft_cap: float | None = Field(15.0, gt=0, description="None: gates not capped")
+    bias: bool = Field(False, description="bias of the q/k/v, output-gate and output Linears")
+    norm_eps: float = Field(1e-6, gt=0, description="epsilon of the per-head layer norm")
+    cell_eps: float = Field(1e-6, gt=0, description="epsilon of the cell's normaliser")
+
+
 BackboneConfig = Annotated[
-    TransformerConfig | MambaConfig | XLSTMConfig, Field(discriminator="type")
+    TransformerConfig | MambaConfig | XLSTMConfig | XLSTMLargeConfig, Field(discriminator="type")
 ]
 
 # --------------------------------------------------------------------------- architectures

@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from xil_server.backbones import BACKBONES
@@ -38,6 +39,7 @@ from xil_server.config import (
     ReferenceDecoderOnlyConfig,
     ReferenceEncoderDecoderConfig,
     TransformerConfig,
+    XLSTMLargeConfig,
 )
 from xil_server.interfaces import Architecture
 from xil_server.layers import sequence_length
@@ -154,6 +156,78 @@ class ConditionedReferenceBlock(ReferenceBlock):
         shift_a, scale_a, gate_a, shift_m, scale_m, gate_m = self.adaLN_zero(c)
         x = x + gate_a * self.attn(shift_a + self.ln_1(x) * scale_a)
         return x + gate_m * self.mlp(shift_m + self.ln_2(x) * scale_m)
+
+
+class RMSNorm(nn.Module):
+    """xLSTM's RMSNorm: ``x * rsqrt(mean(x^2) + eps) * weight`` over the last axis (the eps
+    inside the root, unlike :class:`ClampedRMSNorm`)."""
+
+    def __init__(self, dim: int, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * torch.rsqrt(x.pow(2).mean(dim=-1, keepdim=True) + self.eps) * self.weight
+
+
+def round_up(x: float, multiple: int) -> int:
+    """xLSTM's rounding of the feed-forward width: ``(x + m - 1) // m * m``."""
+    return int((x + multiple - 1) // multiple * multiple)
+
+
+class XLSTMFeedForward(nn.Module):
+    """xLSTM 7B's SwiGLU: ``proj_down(silu(proj_up_gate(x)) * proj_up(x))``, hidden width
+    ``2.6667 D`` rounded as xLSTM rounds it (to 64), no biases."""
+
+    def __init__(self, dim: int, factor: float = 2.6667, multiple: int = 64) -> None:
+        super().__init__()
+        hidden = round_up(dim * factor, multiple)
+        self.proj_up_gate = nn.Linear(dim, hidden, bias=False)
+        self.proj_up = nn.Linear(dim, hidden, bias=False)
+        self.proj_down = nn.Linear(hidden, dim, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.proj_down(F.silu(self.proj_up_gate(x)) * self.proj_up(x))
+
+
+class ReferenceMLSTMBlock(nn.Module):
+    """The reference's xLSTM block (xLSTM 7B's mLSTM block): ``x + mLSTM(RMSNorm(x))``, then
+    ``x + FFN(RMSNorm(x))``; the mixer is :class:`~xil_server.backbones.xlstm.MLSTMLayer`."""
+
+    def __init__(self, backbone: XLSTMLargeConfig, dim: int) -> None:
+        super().__init__()
+        self.norm_mlstm = RMSNorm(dim, backbone.norm_eps)
+        self.mlstm_layer = BACKBONES.build(backbone, dim)
+        self.norm_ffn = RMSNorm(dim, backbone.norm_eps)
+        self.ffn = XLSTMFeedForward(dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.mlstm_layer(self.norm_mlstm(x))
+        return x + self.ffn(self.norm_ffn(x))
+
+
+class ReferenceXLSTMStack(nn.Module):
+    """The reference's ``xLSTMBlockStack`` (no AdaLN, no in-context conditioning): mLSTM
+    blocks and a final RMSNorm (``out_norm``), (B, N, D) -> (B, N, D)."""
+
+    def __init__(self, backbone: XLSTMLargeConfig, dim: int, n_layers: int) -> None:
+        super().__init__()
+        self.blocks = nn.Sequential(*(ReferenceMLSTMBlock(backbone, dim) for _ in range(n_layers)))
+        self.out_norm = RMSNorm(dim, backbone.norm_eps)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.out_norm(self.blocks(x))
+
+
+def reference_stack(
+    cfg: _Reference, backbone: BackboneConfig, dim: int, n_layers: int
+) -> nn.Module:
+    """The reference's stack for this backbone: its xLSTM stack for ``xlstm_large``, else the
+    RMSNorm blocks around the mixer (:class:`ReferenceStack`)."""
+    if isinstance(backbone, XLSTMLargeConfig):
+        return ReferenceXLSTMStack(backbone, dim, n_layers)
+    return ReferenceStack(cfg, backbone, dim, n_layers)
 
 
 class ReferenceStack(nn.Module):
@@ -302,7 +376,7 @@ class ReferenceDecoderOnly(_ReferenceTokens):
         self.time_emb = None if self.bc else TimeEmbedding(cfg.time_embedding, dim, cfg.level_scale)
         self.action_emb = None if self.bc else nn.Linear(action_dim, dim)
         self.query_embed = nn.Embedding(chunk, dim) if self.bc else None
-        self.encoder = ReferenceStack(cfg, backbone, dim, cfg.n_layers)
+        self.encoder = reference_stack(cfg, backbone, dim, cfg.n_layers)
 
     def denoise(self, context: torch.Tensor, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
         """context (B, N, D), noisy actions (B, Ta, Da), level (B,) -> (B, Ta, Da)."""

@@ -17,14 +17,15 @@ from torch import nn
 
 from xil_server.backbones.mamba import Mamba
 from xil_server.backbones.transformer import SelfAttention
-from xil_server.backbones.xlstm import MLSTM
-from xil_server.config import MambaConfig, TransformerConfig, XLSTMConfig
+from xil_server.backbones.xlstm import MLSTM, MLSTMLayer
+from xil_server.config import MambaConfig, TransformerConfig, XLSTMConfig, XLSTMLargeConfig
 from xil_server.registry import Registry
 
 BACKBONES: Registry[nn.Module] = Registry("backbone")
 BACKBONES.register(TransformerConfig, SelfAttention)
 BACKBONES.register(MambaConfig, Mamba)
 BACKBONES.register(XLSTMConfig, MLSTM)
+BACKBONES.register(XLSTMLargeConfig, MLSTMLayer)
 
 # The one field per backbone that scales its parameter count; the Transformer has none
 # (4 D^2 + 4 D at any head count).

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from xil_server.config import XLSTMConfig
+from xil_server.config import XLSTMConfig, XLSTMLargeConfig
 from xil_server.layers import (
     CausalDepthwiseConv1d,
     DerivedWeights,
@@ -228,3 +228,77 @@ class MLSTM(TwoForms):
         h = torch.addcmul(self.norm.bias, normed, self.norm.weight)  # (B, N, E)
         out = self.down(torch.addcmul(h, self.skip, xc) * F.silu(z))
         return self.dropout(out) if self.training else out
+
+
+class MLSTMLayer(nn.Module):
+    """xLSTM 7B's mLSTM layer (``XLSTMLargeConfig``), ``(B, N, D) -> (B, N, D)``, causal.
+
+    ``q, k = x Wq, x Wk`` (width ``qk_dim_factor * D``), ``v = x Wv`` and the output-gate
+    pre-activation ``o = x Wo`` (width ``v_dim_factor * D``); input and forget gate
+    pre-activations ``Linear(D, H)`` (with bias), soft-capped as ``cap * tanh(g / cap)``; the
+    cell (:func:`mlstm_parallel`, q scaled by ``1 / sqrt(Dqk)``); each head's output layer-
+    normed over its ``Dv / H`` values (a learned weight, bias only with ``bias``), times
+    ``sigmoid(o)``; ``out_proj``. Parameter names follow the ``xlstm`` package's, so imported
+    weights map one to one.
+    """
+
+    def __init__(self, cfg: XLSTMLargeConfig, dim: int) -> None:
+        super().__init__()
+        self.n_heads = cfg.n_heads
+        self.qk_dim = int(dim * cfg.qk_dim_factor)
+        self.v_dim = int(dim * cfg.v_dim_factor)
+        for name, width in (("qk", self.qk_dim), ("v", self.v_dim)):
+            if width % cfg.n_heads:
+                raise ValueError(
+                    f"xlstm_large: the {name} width ({width} = {name}_dim_factor * dim) must "
+                    f"be divisible by n_heads ({cfg.n_heads})"
+                )
+        self.cap = cfg.gate_soft_cap
+        self.norm_eps = cfg.norm_eps
+        self.cell_eps = cfg.cell_eps
+        self.q = nn.Linear(dim, self.qk_dim, bias=cfg.bias)
+        self.k = nn.Linear(dim, self.qk_dim, bias=cfg.bias)
+        self.v = nn.Linear(dim, self.v_dim, bias=cfg.bias)
+        self.ogate_preact = nn.Linear(dim, self.v_dim, bias=cfg.bias)
+        self.igate_preact = nn.Linear(dim, cfg.n_heads)
+        self.fgate_preact = nn.Linear(dim, cfg.n_heads)
+        self.multihead_norm = nn.LayerNorm(self.v_dim, eps=cfg.norm_eps, bias=cfg.bias)
+        self.out_proj = nn.Linear(self.v_dim, dim, bias=cfg.bias)
+        self._init_gates()
+
+    @torch.no_grad()
+    def _init_gates(self) -> None:
+        """Forget gates open at first (bias 3..6), input gates near exp(0) = 1."""
+        for gate in (self.igate_preact, self.fgate_preact):
+            nn.init.zeros_(gate.weight)
+        nn.init.normal_(self.igate_preact.bias, std=0.1)
+        self.fgate_preact.bias.copy_(torch.linspace(3.0, 6.0, self.n_heads))
+
+    def _capped(self, g: torch.Tensor) -> torch.Tensor:
+        """(B, N, H) -> (B, H, N), soft-capped."""
+        if self.cap is not None:
+            g = self.cap * torch.tanh(g / self.cap)
+        return g.transpose(1, 2)
+
+    def _heads(self, x: torch.Tensor, width: int) -> torch.Tensor:
+        """(B, N, W) -> (B, H, N, W/H); ``width`` an int, not a traced size."""
+        n = sequence_length(x, 1)
+        return x.view(-1, n, self.n_heads, width // self.n_heads).transpose(1, 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, N, D) -> (B, N, D); output t depends on inputs 0..t only."""
+        n = sequence_length(x, 1)
+        cell = mlstm_parallel(
+            self._heads(self.q(x), self.qk_dim),
+            self._heads(self.k(x), self.qk_dim),
+            self._heads(self.v(x), self.v_dim),
+            self._capped(self.igate_preact(x)),
+            self._capped(self.fgate_preact(x)),
+            eps=self.cell_eps,
+        )  # (B, H, N, Dv/H)
+        dh = self.v_dim // self.n_heads  # an int, not a traced size: layer_norm needs it
+        normed = F.layer_norm(cell, (dh,), eps=self.norm_eps).transpose(1, 2)
+        normed = normed.reshape(-1, n, self.v_dim) * self.multihead_norm.weight
+        if self.multihead_norm.bias is not None:
+            normed = normed + self.multihead_norm.bias
+        return self.out_proj(torch.sigmoid(self.ogate_preact(x)) * normed)
