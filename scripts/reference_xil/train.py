@@ -50,6 +50,8 @@ MODELS: dict[str, tuple[str, str, tuple[int, ...]]] = {
     "ddpm_dec_transformer": ("ddpm_agent", "ddpm/ddpm_dec_transformer", (4,)),
     "bc_dec_transformer": ("bc_agent", "bc/bc_dec_transformer", (1,)),
     "beso_encdec_transformer": ("beso_agent", "beso/beso_encdec_transformer", (4, 2, 8)),
+    # xLSTM: the reference's own mLSTM stack on its native parallel kernel (CPU)
+    "beso_dec_xlstm": ("beso_agent", "beso/beso_dec_xlstm", (4, 2, 8)),
 }
 COMBINATIONS: dict[str, tuple[str, str, tuple[int, ...], str]] = {
     **{f"{k}_pointmlp": (*v, "point_mlp_pooling") for k, v in MODELS.items()},
@@ -111,6 +113,7 @@ def overrides(name: str, demos: Path) -> list[str]:
         "num_workers=0",
         "num_sampling_steps=4",
         *obs,
+        *(["xlstm_encoder_blocks=2"] if "_xlstm" in name else []),
     ]
 
 

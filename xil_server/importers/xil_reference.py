@@ -66,6 +66,11 @@ NETWORKS = {
     "none": "agents.backbones.decoder_only.Dec_only",
 }
 STACK = "agents.backbones.transformer.blocks.TransformerEncoder"
+# The reference's xLSTM stack (xLSTM 7B's mLSTM blocks): this project's xlstm_large mixer in
+# reference.ReferenceXLSTMStack; decoder-only, no AdaLN, no in-context conditioning, on the
+# native parallel kernels (the forward those kernels compute; triton's are CUDA-only).
+XLSTM_STACK = "agents.backbones.xlstm.blocks.xLSTMBlockStack"
+XLSTM_KERNELS = ("parallel--native_autograd", "parallel--native_custbw")
 # The encoder-decoder with a context token and an AdaLN decoder (beso_encdec_transformer):
 # this project's reference_encoder_decoder. Its other forms (cross attention, the AdaLN
 # conditioning on time) are refused.
@@ -309,8 +314,8 @@ def map_run(run: ReferenceRun) -> Imported:
     networks = (NETWORKS[kind], ENCDEC) if kind in ENCDEC_HEADS else (NETWORKS[kind],)
     _require(net.get("_target_"), networks, f"agents.model.{network_key}._target_",
              f"supported: {' or '.join(networks)} (decoder-only; encoder-decoder with a "
-             "context token and AdaLN decoder); Mamba and xLSTM networks, and BC's "
-             "encoder-decoder (EncDec) are not imported yet")  # fmt: skip
+             "context token and AdaLN decoder); BC's encoder-decoder (EncDec) is not "
+             "imported yet")  # fmt: skip
     encdec = net["_target_"] == ENCDEC
     if encdec:
         _require(net.get("forward_type"), "context_token",
@@ -326,8 +331,18 @@ def map_run(run: ReferenceRun) -> Imported:
         _require(bool(decoder.get("use_cross_attention", False)), False,
                  f"agents.model.{network_key}.decoder.use_cross_attention", "supported: false")  # fmt: skip
     stack = net["encoder"]
-    _require(stack.get("_target_"), STACK, f"agents.model.{network_key}.encoder._target_",
-             f"supported: {STACK} (Mamba needs CUDA kernels; xLSTM is not mapped yet)")  # fmt: skip
+    stacks = (STACK,) if encdec else (STACK, XLSTM_STACK)
+    _require(stack.get("_target_"), stacks, f"agents.model.{network_key}.encoder._target_",
+             f"supported: {' or '.join(stacks)} (Mamba needs CUDA kernels; xLSTM with the "
+             "decoder-only network only)")  # fmt: skip
+    xlstm = stack["_target_"] == XLSTM_STACK
+    if xlstm:
+        backbone = _xlstm_backbone(stack, f"agents.model.{network_key}.encoder")
+        n_layers = int(stack["num_blocks"])
+    else:
+        backbone = {"type": "transformer", "n_heads": int(stack["n_heads"]),
+                    "causal": bool(stack.get("causal", True))}  # fmt: skip
+        n_layers = int(stack["n_layers"])
     _require(bool(net.get("use_ada_conditioning", False)), False,
              f"agents.model.{network_key}.use_ada_conditioning", "supported: false")  # fmt: skip
     for flag in ("if_robot_states", "if_film_condition"):
@@ -357,7 +372,7 @@ def map_run(run: ReferenceRun) -> Imported:
     encoders.append(encoder)
     architecture: dict[str, Any] = {
             "type": "reference_decoder_only",
-            "n_layers": int(stack["n_layers"]),
+            "n_layers": n_layers,
             "time_embedding": kind,
             "level_scale": float(_get(agent, "model.n_timesteps")) if kind == "ddpm" else 1.0,
             "goal_tokens": 1 if goal else 0,
@@ -369,7 +384,7 @@ def map_run(run: ReferenceRun) -> Imported:
     if encdec:
         architecture = {
             "type": "reference_encoder_decoder",
-            "encoder_layers": int(stack["n_layers"]),
+            "encoder_layers": n_layers,
             "decoder_layers": int(net["decoder"]["n_layers"]),
             "time_embedding": kind,
             "goal_tokens": architecture["goal_tokens"],
@@ -382,8 +397,7 @@ def map_run(run: ReferenceRun) -> Imported:
         "obs_history": obs_history,
         "chunk": int(net["action_seq_len"]),
         "encoders": encoders,
-        "backbone": {"type": "transformer", "n_heads": int(stack["n_heads"]),
-                     "causal": bool(stack.get("causal", True))},
+        "backbone": backbone,
         "architecture": architecture,
         "head": _head(agent, kind, cfg).model_dump(),
         "normalization": {"observations": "none", "actions": "minmax"},
@@ -401,6 +415,19 @@ def map_run(run: ReferenceRun) -> Imported:
     weights, mapping = _map_weights(run, prefix, kind, cams, goal)
     combination = f"{kind}/{net['_target_']}/{enc['_target_'].rsplit('.', 1)[-1]}"
     return Imported(config, spec, weights, normalizer, mapping, combination)
+
+
+def _xlstm_backbone(stack: Mapping[str, Any], key: str) -> dict[str, Any]:
+    """xLSTMBlockStack -> this project's xlstm_large mixer (its xLSTMLargeConfig defaults:
+    q/k half the width, soft cap 15, no biases, eps 1e-6: xLSTMBlockStack sets no other)."""
+    _require(bool(stack.get("adaLN_zero", False)), False, f"{key}.adaLN_zero",
+             "supported: false (the decoder-only stack)")  # fmt: skip
+    _require(bool(stack.get("in_context_cond", False)), False, f"{key}.in_context_cond",
+             "supported: false")  # fmt: skip
+    _require(stack.get("mode", "train"), "train", f"{key}.mode", "supported: train")
+    _require(stack.get("chunkwise_kernel", XLSTM_KERNELS[0]), XLSTM_KERNELS,
+             f"{key}.chunkwise_kernel", f"supported: {', '.join(XLSTM_KERNELS)}")  # fmt: skip
+    return {"type": "xlstm_large", "n_heads": int(stack["num_heads"])}
 
 
 def _image_encoder(
