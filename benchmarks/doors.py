@@ -52,6 +52,19 @@ def predict_door(target: str, model: str, frame: Mapping[str, np.ndarray]) -> Ca
     return lambda seed: client.predict(frame, seed=seed).actions
 
 
+def stream_door(target: str, model: str, frame: Mapping[str, np.ndarray]) -> Call:
+    """One ``StreamActions`` session, one frame per call (the server keeps the history). Its
+    noise comes from the episode's seed and the frame's index, not the call's ``seed``."""
+    session = PolicyClient(target, model=model).session(seed=0)
+
+    def call(seed: int) -> np.ndarray:
+        chunk = session.step(frame)
+        assert chunk is not None
+        return chunk.actions
+
+    return call
+
+
 def oip_door(target: str, model: str, frame: Mapping[str, np.ndarray]) -> Call:
     stub = oip_grpc.GRPCInferenceServiceStub(grpc.insecure_channel(target))
 

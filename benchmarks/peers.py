@@ -9,6 +9,8 @@ by one (the order flipping each round), so a noisy spell of the machine hits all
 - ``openpi``: openpi-client -> openpi's server (the peer);
 - ``xil_predict``: this project's client -> ``xil.v1 Predict``;
 - ``xil_openpi_door``: openpi-client -> ``xil serve --openpi-port`` (what openpi users get);
+- ``xil_stream``: a ``StreamActions`` session step (this project's client; a session's noise
+  follows its frame index, so its actions differ from the others' for the same seed);
 - ``in_process``: the same engine called in this process, no server: each server's
   ``*_overhead_p50_ms`` is its p50 minus this one's.
 
@@ -30,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import start_server, stop_server, write_result
-from benchmarks.doors import compare, free_port, openpi_door, predict_door
+from benchmarks.doors import compare, free_port, openpi_door, predict_door, stream_door
 from clients.client import PolicyClient
 from xil_server.runtime.engine import example_observations, load_engine
 from xil_server.serving.run import default_model_dir
@@ -107,6 +109,7 @@ def main() -> None:
             "openpi": openpi_door(peer_port, target, model, frame),
             "xil_predict": predict_door(target, model, frame),
             "xil_openpi_door": openpi_door(door_port, target, model, frame),
+            "xil_stream": stream_door(target, model, frame),
             # The engine alone, in this process: what each server adds is its p50 minus this.
             "in_process": lambda seed: engine.predict(
                 window, None, [np.random.default_rng(seed)]
@@ -114,7 +117,7 @@ def main() -> None:
         }
         result = {"model": model} | compare(calls, args.requests, args.warmup)  # vs openpi
         p50 = {name: float(result[f"{name}_p50_ms"]) for name in calls}  # type: ignore[arg-type]
-        for name in ("openpi", "xil_predict", "xil_openpi_door"):
+        for name in ("openpi", "xil_predict", "xil_openpi_door", "xil_stream"):
             result[f"{name}_overhead_p50_ms"] = round(p50[name] - p50["in_process"], 3)
     finally:
         stop_server(xil)

@@ -319,6 +319,8 @@ def main() -> None:
             result[f"{label}_grpc_over_in_process_p50_ratio"] = round(rp / lp, 3)
             result[f"{label}_echo_p50_ms"] = round(ep, 3)
             result[f"{label}_echo_aio_p50_ms"] = round(ap, 3)
+            # Issue 30's goal (<= 1.3): what Predict adds to the model call / gRPC's own floor.
+            result[f"{label}_overhead_over_echo_p50_ratio"] = round((rp - lp) / ep, 3)
             for part, ms in splits[label].items():
                 result[f"{label}_{part}_mean_ms"] = round(ms, 3)
             # What the round trip adds outside the server's model call (its mean minus the

@@ -53,6 +53,10 @@ build_venv() {
   # mamba-ssm: CUDA kernels only (no CPU path), left out; its combinations are refused.
   "$py" -m pip install -q hydra-core==1.3.8 omegaconf einops h5py numpy scipy matplotlib \
     torchsde torchdiffeq tqdm wandb opencv-python-headless termcolor easydict
+  # triton: the reference's vendored mlstm_kernels (agents/backbones/xlstm) import
+  # triton.language at import time even for their native torch kernels; it installs and
+  # imports without a GPU. The xLSTM runs use the native parallel kernel (CPU), never triton's.
+  "$py" -m pip install -q --no-deps triton==3.9.0
   "$py" -c "import torch; assert torch.__version__.startswith('2.13.0'), torch.__version__"
   mkdir -p "$VENV/x_il"
   if [ -d "$src/.git" ] || [ -f "$src/HEAD" ]; then

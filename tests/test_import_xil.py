@@ -43,6 +43,10 @@ FIXTURES = [
     "ddpm_dec_transformer_pointmlp",
     "bc_dec_transformer_pointmlp",
     "beso_encdec_transformer_pointmlp",
+    "beso_dec_xlstm_pointmlp",
+    "beso_dec_transformer_pointmlp_states",
+    "fm_encdec_transformer_pointmlp",
+    "bc_encdec_transformer_pointmlp",
 ]
 COMBINATIONS = (
     FIXTURES
@@ -215,7 +219,10 @@ ENCODER = (
 )
 
 
-ENCDEC = next((n for n in COMBINATIONS if "_encdec_" in n), None)
+ENCDEC = next((n for n in COMBINATIONS if n.startswith("beso_encdec_")), None)
+CROSS = next((n for n in COMBINATIONS if n.startswith("fm_encdec_")), None)
+XLSTM = next((n for n in COMBINATIONS if "_xlstm_" in n), None)
+STATES = next((n for n in COMBINATIONS if n.endswith("_states")), None)
 
 
 @pytest.mark.parametrize(
@@ -237,9 +244,25 @@ ENCDEC = next((n for n in COMBINATIONS if "_encdec_" in n), None)
         (BESO, ENCODER, "agents.encoders.dino_img_encoder.DinoV2", "_target_"),
         (BESO, ENCODER, "agents.encoders.point_attn_encoder.PointAttnEncoder", "_target_"),
         (BESO, "sampler_type: ddim", "sampler_type: dpmpp_2m", "agents.sampler_type"),
-        (BESO, "if_robot_states: false", "if_robot_states: true", "agents.if_robot_states"),
-        (ENCDEC, "forward_type: context_token", "forward_type: cross_attn", "forward_type"),
+        (STATES, "obs_dim: 9", "obs_dim: 12", "agents.state_dim"),
+        (BESO, "if_film_condition: false", "if_film_condition: true", "agents.if_film_condition"),
+        (ENCDEC, "forward_type: context_token", "forward_type: cross_attn", "decoder._target_"),
+        (CROSS, "forward_type: cross_attn", "forward_type: context_token", "decoder._target_"),
+        (CROSS, "use_cross_attention: true", "use_cross_attention: false", "use_cross_attention"),
         (ENCDEC, "blocks.TransformerFiLMEncoder", "blocks.TransformerDecoder", "decoder._target_"),
+        (
+            XLSTM,
+            "xlstm_encoder_adaLN_zero: false",
+            "xlstm_encoder_adaLN_zero: true",
+            "encoder.adaLN_zero",
+        ),
+        (XLSTM, "xlstm_encoder_mode: train", "xlstm_encoder_mode: inference", "encoder.mode"),
+        (
+            XLSTM,
+            "xlstm_encoder_chunkwise_kernel: parallel--native_autograd",
+            "xlstm_encoder_chunkwise_kernel: chunkwise--triton_xl_chunk",
+            "encoder.chunkwise_kernel",
+        ),
     ],
     ids=[
         "agent",
@@ -248,16 +271,22 @@ ENCDEC = next((n for n in COMBINATIONS if "_encdec_" in n), None)
         "hub_encoder",
         "point_attention",
         "sampler",
-        "states",
-        "encdec_cross_attention",
+        "states_dim",
+        "film",
+        "encdec_cross_attention_film_decoder",
+        "encdec_context_token_plain_decoder",
+        "encdec_no_cross_attention",
         "encdec_plain_decoder",
+        "xlstm_adaln",
+        "xlstm_inference_mode",
+        "xlstm_triton_kernel",
     ],
 )
 def test_unmappable_runs_are_refused_naming_the_key(
     run_name: str | None, old: str, new: str, key: str, tmp_path: Path
 ) -> None:
     if run_name is None:
-        pytest.skip(f"no encoder-decoder run in {RUNS}")  # only with XIL_REF_FIXTURES
+        pytest.skip(f"no such run in {RUNS}")  # only with XIL_REF_FIXTURES
     run = edited(tmp_path, run_name, old, new)
     with pytest.raises(ImportRefused, match=key.replace(".", r"\.")) as err:
         map_run(read(run))

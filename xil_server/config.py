@@ -346,7 +346,9 @@ class ReferenceEncoderDecoderConfig(Strict):
     type: Literal["reference_encoder_decoder"] = "reference_encoder_decoder"
     encoder_layers: int = Field(4, ge=1)
     decoder_layers: int = Field(6, ge=1)
-    time_embedding: Literal["beso", "rf"] = "beso"
+    # "none": behaviour cloning (the reference's EncDec): no time token, learned action
+    # queries (no position embedding) in place of the noisy actions; cross_attn only.
+    time_embedding: Literal["beso", "rf", "none"] = "beso"
     level_scale: float = Field(1.0, gt=0)
     goal_tokens: int = Field(
         0, ge=0, description="the first obs tokens are goal tokens, already embedded"
@@ -354,6 +356,20 @@ class ReferenceEncoderDecoderConfig(Strict):
     linear_output: bool = Field(True, description="False: Linear(D, 100) -> GELU -> Linear")
     qk_norm: bool = True
     bias: bool = Field(False, description="bias of the attention output and MLP output")
+    # context_token: the encoder's context-token output conditions AdaLN decoder blocks;
+    # cross_attn: no context token; the decoder blocks (self-attention, cross-attention to
+    # every encoder output, MLP; no AdaLN) attend to the encoder's outputs, the cross
+    # attention causal as the reference's (action token i sees encoder tokens 0..i).
+    forward_type: Literal["context_token", "cross_attn"] = "context_token"
+
+    @model_validator(mode="after")
+    def _check_bc(self) -> ReferenceEncoderDecoderConfig:
+        if self.time_embedding == "none" and self.forward_type != "cross_attn":
+            raise ValueError(
+                "time_embedding 'none' (behaviour cloning) needs forward_type 'cross_attn' "
+                "(the reference's EncDec form that is imported)"
+            )
+        return self
 
 
 ArchitectureConfig = Annotated[

@@ -5,8 +5,8 @@ no point clouds, and the reference reads point clouds only from RoboCasa's files
 ``RobocasaDataset``: ``obs["point_cloud"]`` of one frame, (1, N, 3), beside the instruction).
 This class keeps everything of the reference's LIBERO loader (its files, task embeddings,
 slices, actions, masks: what its trainer and MinMaxScaler read) and hands the agent
-``obs = {"point_cloud": (1, N, 3), "lang_emb": ...}`` instead of the camera images, so the
-agent takes its own point-cloud branch (``BaseAgent.compute_input_embeddings``).
+``obs = {"point_cloud": (1, N, 3), "lang_emb": ..., "robot_states": ...}`` instead of the
+camera images, so the agent takes its own point-cloud branch (``BaseAgent.compute_input_embeddings``).
 
 Hydra: ``trainset._target_=pc_dataset.PointCloudLiberoDataset`` (train.py puts this folder on
 the path).
@@ -47,7 +47,12 @@ class PointCloudLiberoDataset(LiberoDataset):
         i, start, _ = self.slices[idx]
         cloud = self.point_clouds[i][start : start + 1]
         return (
-            {"point_cloud": torch.from_numpy(cloud).float(), "lang_emb": obs["lang_emb"]},
+            {
+                "point_cloud": torch.from_numpy(cloud).float(),
+                "lang_emb": obs["lang_emb"],
+                # read only by an agent with if_robot_states (its state_emb token)
+                "robot_states": obs["robot_states"],
+            },
             act,
             mask,
         )

@@ -52,12 +52,19 @@ MODELS: dict[str, tuple[str, str, tuple[int, ...]]] = {
     "beso_encdec_transformer": ("beso_agent", "beso/beso_encdec_transformer", (4, 2, 8)),
     # xLSTM: the reference's own mLSTM stack on its native parallel kernel (CPU)
     "beso_dec_xlstm": ("beso_agent", "beso/beso_dec_xlstm", (4, 2, 8)),
+    # the encoder-decoders with a cross-attention decoder (forward_type cross_attn)
+    "fm_encdec_transformer": ("fm_agent", "fm/fm_encdec_transformer", (4, 2, 8)),
+    "bc_encdec_transformer": ("bc_agent", "bc/bc_encdec_transformer", (1,)),
 }
 COMBINATIONS: dict[str, tuple[str, str, tuple[int, ...], str]] = {
     **{f"{k}_pointmlp": (*v, "point_mlp_pooling") for k, v in MODELS.items()},
+    # the robot states beside the point cloud (if_robot_states: the agent's state_emb token)
+    "beso_dec_transformer_pointmlp_states": (*MODELS["beso_dec_transformer"], "point_mlp_pooling"),
     **{f"{k}_resnet": (*v, "resnet") for k, v in MODELS.items()},
 }
-FIXTURES = [k for k in COMBINATIONS if k.endswith("_pointmlp")]
+FIXTURES = [k for k in COMBINATIONS if "_pointmlp" in k]
+# The reference LiberoDataset's robot_states: these demo keys, concatenated.
+ROBOT_STATES = ("joint_states", "gripper_states")
 IMAGE = 32  # px, the demos' camera size
 SUITE = "libero_object"
 # Fixture files: what a reference run leaves that the importer reads, and the parity record.
@@ -114,6 +121,8 @@ def overrides(name: str, demos: Path) -> list[str]:
         "num_sampling_steps=4",
         *obs,
         *(["xlstm_encoder_blocks=2"] if "_xlstm" in name else []),
+        # one more obs token: the agent's state_emb of robot_states, after the cloud's
+        *(["agents.if_robot_states=true", "obs_tokens=2"] if name.endswith("_states") else []),
     ]
 
 
@@ -185,14 +194,19 @@ def recorded_noise(draws: list[np.ndarray]) -> Iterator[None]:
             setattr(torch, attr, fn)
 
 
-def observations(demos: Path, rows: tuple[int, ...], encoder: str) -> dict[str, np.ndarray]:
+def observations(
+    demos: Path, rows: tuple[int, ...], encoder: str, states: bool = False
+) -> dict[str, np.ndarray]:
     """Frames ``rows`` of the first demo: images (B, H, W, 3) uint8, or the point clouds
-    (B, N, 3) float32."""
+    (B, N, 3) float32; with ``states`` the robot states' keys too (B, d) float32."""
     file = next((demos / SUITE).glob("*_demo.hdf5"))
     with h5py.File(file, "r") as f:
         obs = f["data/demo_0/obs"]
         if encoder != "resnet":
-            return {"point_cloud": obs["point_cloud"][list(rows)].astype(np.float32)}
+            out = {"point_cloud": obs["point_cloud"][list(rows)].astype(np.float32)}
+            if states:
+                out.update({k: obs[k][list(rows)].astype(np.float32) for k in ROBOT_STATES})
+            return out
         return {
             "agentview_image": obs["agentview_rgb"][list(rows)],
             "eye_in_hand_image": obs["eye_in_hand_rgb"][list(rows)],
@@ -201,13 +215,19 @@ def observations(demos: Path, rows: tuple[int, ...], encoder: str) -> dict[str, 
 
 def agent_input(images: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     """The agent's (B, 1, ...) inputs: images as its LiberoDataset gives them (C, H, W in
-    [0, 1]), point clouds as they are."""
-    return {
+    [0, 1]), point clouds as they are, the robot states' keys concatenated as its
+    ``robot_states`` (B, 1, 9)."""
+    out = {
         k: torch.from_numpy(v)[:, None]
         if k == "point_cloud"
         else torch.from_numpy(v).float().permute(0, 3, 1, 2)[:, None] / 255.0
         for k, v in images.items()
+        if k not in ROBOT_STATES
     }
+    if ROBOT_STATES[0] in images:
+        parts = [torch.from_numpy(images[k]) for k in ROBOT_STATES]
+        out["robot_states"] = torch.cat(parts, dim=-1)[:, None]
+    return out
 
 
 def fixture(reference: Path, name: str, demos: Path, run: Path) -> dict[str, Any]:
@@ -228,7 +248,7 @@ def fixture(reference: Path, name: str, demos: Path, run: Path) -> dict[str, Any
         tasks = pickle.load(f)
     task = next((demos / SUITE).glob("*_demo.hdf5")).name[: -len("_demo.hdf5")]
     lang = tasks[task].float()  # (1, 512)
-    images = observations(demos, (0, 20), COMBINATIONS[name][3])
+    images = observations(demos, (0, 20), COMBINATIONS[name][3], name.endswith("_states"))
     batch = len(next(iter(images.values())))
     out: dict[str, np.ndarray] = {f"obs.{k}": v for k, v in images.items()}
     out["lang_emb"] = lang.numpy()

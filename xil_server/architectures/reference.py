@@ -89,6 +89,29 @@ class QKNormAttention(nn.Module):
         return self.c_proj(out.transpose(1, 2).reshape(-1, n, d))
 
 
+class CrossAttention(QKNormAttention):
+    """x (B, L, D) attends to context (B, S, D): q from x, k and v from the context. Causal
+    as the reference's (``scaled_dot_product_attention(is_causal=True)`` over L x S: the mask
+    aligned top-left, query i sees context tokens 0..i), or not at all."""
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        n, m = sequence_length(x, 1), sequence_length(context, 1)
+        d, h = self.c_proj.in_features, self.n_heads
+
+        def heads(t: torch.Tensor, length: int) -> torch.Tensor:  # (B, N, D) -> (B, H, N, D/H)
+            return t.view(-1, length, h, d // h).transpose(1, 2)
+
+        q = self.q_norm(heads(self.query(x), n))
+        k = self.k_norm(heads(self.key(context), m))
+        v = heads(self.value(context), m)
+        scores = (q * (d // h) ** -0.5) @ k.transpose(-2, -1)  # (B, H, L, S)
+        if self.causal:
+            later = torch.ones(n, m, dtype=torch.bool, device=x.device).triu(1)
+            scores = scores.masked_fill(later, float("-inf"))
+        out = scores.softmax(-1) @ v
+        return self.c_proj(out.transpose(1, 2).reshape(-1, n, d))
+
+
 class SwiGLU(nn.Module):
     """``Linear(D, 2H)`` -> first half (value) * SiLU(second half, gate)."""
 
@@ -228,6 +251,38 @@ def reference_stack(
     if isinstance(backbone, XLSTMLargeConfig):
         return ReferenceXLSTMStack(backbone, dim, n_layers)
     return ReferenceStack(cfg, backbone, dim, n_layers)
+
+
+class CrossReferenceBlock(ReferenceBlock):
+    """The reference's decoder block with cross attention (``use_cross_attention``):
+    ``x + attn(ln_1(x))``, ``x + cross_att(ln3(x), context)``, ``x + mlp(ln_2(x))``."""
+
+    def __init__(self, cfg: _Reference, backbone: TransformerConfig, dim: int) -> None:
+        super().__init__(cfg, backbone, dim)
+        self.cross_att = CrossAttention(dim, backbone.n_heads, backbone.causal, cfg.bias,
+                                        cfg.qk_norm)  # fmt: skip
+        self.ln3 = ClampedRMSNorm(dim, 1e-6)
+
+    def attend(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.ln_1(x))
+        x = x + self.cross_att(self.ln3(x), context)
+        return x + self.mlp(self.ln_2(x))
+
+
+class CrossReferenceStack(nn.Module):
+    """Cross-attention blocks and a final RMSNorm: x (B, L, D), context (B, S, D) -> (B, L, D)."""
+
+    def __init__(self, cfg: _Reference, backbone: TransformerConfig, dim: int, n_layers: int):
+        super().__init__()
+        self.blocks = nn.ModuleList(
+            CrossReferenceBlock(cfg, backbone, dim) for _ in range(n_layers)
+        )
+        self.ln = ClampedRMSNorm(dim, 1e-6)
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        for block in self.blocks:
+            x = block.attend(x, context)  # type: ignore[operator]
+        return self.ln(x)
 
 
 class ReferenceStack(nn.Module):
@@ -419,14 +474,28 @@ class ReferenceEncoderDecoder(_ReferenceTokens):
             action_dim=action_dim,
             pos_emb=True,
         )
-        self.time_emb = TimeEmbedding(cfg.time_embedding, dim, cfg.level_scale)
-        self.action_emb = nn.Linear(action_dim, dim)
-        self.context_embed = nn.Embedding(1, dim)
+        self.bc = cfg.time_embedding == "none"
+        self.cross = cfg.forward_type == "cross_attn"
+        self.time_emb = None if self.bc else TimeEmbedding(cfg.time_embedding, dim, cfg.level_scale)
+        self.action_emb = None if self.bc else nn.Linear(action_dim, dim)
+        self.query_embed = nn.Embedding(chunk, dim) if self.bc else None
+        self.context_embed = None if self.cross else nn.Embedding(1, dim)
         self.encoder = ReferenceStack(cfg, backbone, dim, cfg.encoder_layers)
-        self.decoder = ConditionedReferenceStack(cfg, backbone, dim, cfg.decoder_layers)
+        self.decoder: nn.Module
+        if self.cross:
+            if not isinstance(backbone, TransformerConfig):
+                raise ValueError("reference_encoder_decoder: forward_type 'cross_attn' needs "
+                                 "the transformer backbone (its cross attention)")  # fmt: skip
+            self.decoder = CrossReferenceStack(cfg, backbone, dim, cfg.decoder_layers)
+        else:
+            self.decoder = ConditionedReferenceStack(cfg, backbone, dim, cfg.decoder_layers)
 
     def denoise(self, context: torch.Tensor, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
         """context (B, N, D), noisy actions (B, Ta, Da), level (B,) -> (B, Ta, Da)."""
+        if self.cross:
+            return self._cross_attn(context, x, level)
+        assert self.time_emb is not None and self.action_emb is not None
+        assert self.context_embed is not None
         n = sequence_length(context, 1)
         token = self.context_embed.weight[None].expand(context.shape[0], -1, -1)
         seq = torch.cat([self.time_emb(level), context, token], dim=1)
@@ -434,3 +503,23 @@ class ReferenceEncoderDecoder(_ReferenceTokens):
         assert self.pos_emb is not None
         actions = self.action_emb(x) + self.pos_emb[:, n : n + self.chunk]
         return self.action_pred(self.decoder(actions, condition)[:, -self.chunk :])
+
+    def _cross_attn(
+        self, context: torch.Tensor, x: torch.Tensor, level: torch.Tensor
+    ) -> torch.Tensor:
+        """forward_type cross_attn: the decoder attends to every encoder output. Diffusion
+        (``Noise_EncDec``): the encoder over ``[time, goal..., obs...]``, the decoder over the
+        noisy action tokens (with their positions). BC (``EncDec``): the encoder over
+        ``[goal..., obs...]``, the decoder over the learned queries (no positions)."""
+        if self.query_embed is not None:
+            queries = self.query_embed.weight[None].expand(context.shape[0], -1, -1)
+            # + an empty sum (exactly 0): keeps x and level inputs of the exported graph
+            tokens = queries + (x[:, :0].sum() + level[:0].sum())
+            encoded = self.encoder(context)
+        else:
+            assert self.time_emb is not None and self.action_emb is not None
+            assert self.pos_emb is not None
+            n = sequence_length(context, 1)
+            tokens = self.action_emb(x) + self.pos_emb[:, n : n + self.chunk]
+            encoded = self.encoder(torch.cat([self.time_emb(level), context], dim=1))
+        return self.action_pred(self.decoder(tokens, encoded)[:, -self.chunk :])

@@ -77,6 +77,11 @@ XLSTM_KERNELS = ("parallel--native_autograd", "parallel--native_custbw")
 ENCDEC = "agents.backbones.encoder_decoder.Noise_EncDec"
 ADALN_DECODER = "agents.backbones.transformer.blocks.TransformerFiLMEncoder"
 ENCDEC_HEADS = ("beso", "rf")
+# Cross attention (forward_type cross_attn): Noise_EncDec (BESO, RF) and BC's EncDec, with
+# TransformerDecoder blocks (self-attention, cross-attention, MLP): reference_encoder_decoder
+# with forward_type cross_attn.
+BC_ENCDEC = "agents.backbones.encoder_decoder.EncDec"
+CROSS_DECODER = "agents.backbones.transformer.blocks.TransformerDecoder"
 IMAGE_ENCODER = "agents.encoders.multi_image_obs_encoder.MultiImageObsEncoder"
 RGB_MODEL = "agents.encoders.resnets.BesoResNetEncoder"
 # The reference's pooled point MLP (configs/agents/obs_encoders/point_mlp_pooling.yaml): one
@@ -85,6 +90,8 @@ POINT_MLP_POOL = "agents.encoders.point_mlp_encoder.PointMLPEncoder_Pool"
 OBS_ENCODERS = (IMAGE_ENCODER, POINT_MLP_POOL)
 # The reference's observation key of point clouds -> this project's (the simulator clients').
 POINT_CLOUD_KEY = ("point_cloud", "pointcloud")
+# The reference LiberoDataset's robot_states: these keys of the demos, concatenated.
+ROBOT_STATES = (("joint_states", 7), ("gripper_states", 2))
 # Language encoders whose output the run never used: its goal is the suite's precomputed
 # embedding (obs["lang_emb"]), so their weights are dropped.
 LANGUAGE = ("torch.nn.Identity", "agents.encoders.clip_lang_encoder.LangClip")
@@ -311,25 +318,32 @@ def map_run(run: ReferenceRun) -> Imported:
     _require(_get(agent, "model._target_"), model_target, "agents.model._target_",
              f"{target} runs {model_target}")  # fmt: skip
     net = _get(agent, f"model.{network_key}")
-    networks = (NETWORKS[kind], ENCDEC) if kind in ENCDEC_HEADS else (NETWORKS[kind],)
+    encdecs = {**{k: ENCDEC for k in ENCDEC_HEADS}, "none": BC_ENCDEC}
+    networks = (NETWORKS[kind], encdecs[kind]) if kind in encdecs else (NETWORKS[kind],)
     _require(net.get("_target_"), networks, f"agents.model.{network_key}._target_",
              f"supported: {' or '.join(networks)} (decoder-only; encoder-decoder with a "
-             "context token and AdaLN decoder); BC's encoder-decoder (EncDec) is not "
-             "imported yet")  # fmt: skip
-    encdec = net["_target_"] == ENCDEC
+             "context token and AdaLN decoder, or with a cross-attention decoder)")  # fmt: skip
+    encdec = net["_target_"] in (ENCDEC, BC_ENCDEC)
+    forward = "context_token"
     if encdec:
-        _require(net.get("forward_type"), "context_token",
-                 f"agents.model.{network_key}.forward_type",
-                 "supported: context_token (the AdaLN decoder)")  # fmt: skip
+        key = f"agents.model.{network_key}"
+        # both classes default to cross_attn; BC's context-token form is not mapped
+        forward = net.get("forward_type", "cross_attn")
+        forwards = ("cross_attn",) if kind == "none" else ("context_token", "cross_attn")
+        _require(forward, forwards, f"{key}.forward_type",
+                 f"supported: {', '.join(forwards)} (context_token: the AdaLN decoder; "
+                 "cross_attn: the cross-attention decoder)")  # fmt: skip
         decoder = net["decoder"]
-        _require(decoder.get("_target_"), ADALN_DECODER,
-                 f"agents.model.{network_key}.decoder._target_", f"supported: {ADALN_DECODER}")  # fmt: skip
-        for key in ("n_heads", "embed_dim", "causal", "qk_norm", "bias"):
-            _require(decoder.get(key), net["encoder"].get(key),
-                     f"agents.model.{network_key}.decoder.{key}",
-                     f"supported: the encoder's ({net['encoder'].get(key)!r})")  # fmt: skip
-        _require(bool(decoder.get("use_cross_attention", False)), False,
-                 f"agents.model.{network_key}.decoder.use_cross_attention", "supported: false")  # fmt: skip
+        cross = forward == "cross_attn"
+        want = CROSS_DECODER if cross else ADALN_DECODER
+        _require(decoder.get("_target_"), want, f"{key}.decoder._target_",
+                 f"supported with forward_type {forward}: {want}")  # fmt: skip
+        for name in ("n_heads", "embed_dim", "causal", "qk_norm", "bias"):
+            _require(decoder.get(name), net["encoder"].get(name), f"{key}.decoder.{name}",
+                     f"supported: the encoder's ({net['encoder'].get(name)!r})")  # fmt: skip
+        _require(bool(decoder.get("use_cross_attention", cross)), cross,
+                 f"{key}.decoder.use_cross_attention",
+                 f"supported with forward_type {forward}: {str(cross).lower()}")  # fmt: skip
     stack = net["encoder"]
     stacks = (STACK,) if encdec else (STACK, XLSTM_STACK)
     _require(stack.get("_target_"), stacks, f"agents.model.{network_key}.encoder._target_",
@@ -345,8 +359,9 @@ def map_run(run: ReferenceRun) -> Imported:
         n_layers = int(stack["n_layers"])
     _require(bool(net.get("use_ada_conditioning", False)), False,
              f"agents.model.{network_key}.use_ada_conditioning", "supported: false")  # fmt: skip
-    for flag in ("if_robot_states", "if_film_condition"):
-        _require(bool(agent.get(flag, False)), False, f"agents.{flag}", "supported: false")
+    _require(bool(agent.get("if_film_condition", False)), False, "agents.if_film_condition",
+             "supported: false")  # fmt: skip
+    states = bool(agent.get("if_robot_states", False))
     lang = _get(agent, "language_encoders._target_", "torch.nn.Identity")
     _require(lang, LANGUAGE, "agents.language_encoders._target_", f"supported: {LANGUAGE}")
     enc = agent["obs_encoders"]
@@ -361,6 +376,11 @@ def map_run(run: ReferenceRun) -> Imported:
         encoder, observations, per_frame = _point_encoder(enc, dim, run.points)
     else:
         encoder, observations, per_frame = _image_encoder(enc, dim)
+    state_encoder = None
+    if states:
+        state_encoder, state_specs = _state_encoder(agent, dim)
+        observations = (*observations, *state_specs)
+        per_frame += 1
     n_tokens = int(net["obs_seq_len"])
     _require(n_tokens, per_frame * obs_history, f"agents.model.{network_key}.obs_seq_len",
              f"must be obs tokens per frame x obs_seq_len ({per_frame} x {obs_history})")  # fmt: skip
@@ -370,6 +390,8 @@ def map_run(run: ReferenceRun) -> Imported:
         encoders.append({"type": "task_embedding",
                          "instructions": [instruction(t) for t in run.task_embeddings]})  # fmt: skip
     encoders.append(encoder)
+    if state_encoder is not None:
+        encoders.append(state_encoder)
     architecture: dict[str, Any] = {
             "type": "reference_decoder_only",
             "n_layers": n_layers,
@@ -388,6 +410,7 @@ def map_run(run: ReferenceRun) -> Imported:
             "decoder_layers": int(net["decoder"]["n_layers"]),
             "time_embedding": kind,
             "goal_tokens": architecture["goal_tokens"],
+            "forward_type": forward,
             "linear_output": architecture["linear_output"],
             "qk_norm": architecture["qk_norm"],
             "bias": architecture["bias"],
@@ -412,9 +435,26 @@ def map_run(run: ReferenceRun) -> Imported:
         task=str(_get(cfg, "task_suite", "")) or None,
     )
     cams = list(encoder["keys"]) if encoder["type"] == "resnet" else []
-    weights, mapping = _map_weights(run, prefix, kind, cams, goal)
+    weights, mapping = _map_weights(run, prefix, kind, cams, goal, states)
     combination = f"{kind}/{net['_target_']}/{enc['_target_'].rsplit('.', 1)[-1]}"
     return Imported(config, spec, weights, normalizer, mapping, combination)
+
+
+def _state_encoder(
+    agent: Mapping[str, Any], dim: int
+) -> tuple[dict[str, Any], tuple[ObservationSpec, ...]]:
+    """``if_robot_states``: the reference's ``state_emb`` Linear(state_dim, latent_dim) over its
+    LiberoDataset's ``robot_states`` (``joint_states`` (7) and ``gripper_states`` (2)
+    concatenated), one token per frame after the perceptual tokens -> this project's state
+    encoder over those two keys with one Linear (``n_layers: 1``)."""
+    state_dim = int(_get(agent, "state_dim"))
+    _require(state_dim, sum(n for _, n in ROBOT_STATES), "agents.state_dim",
+             "supported: LIBERO's robot_states (joint_states 7 + gripper_states 2)")  # fmt: skip
+    latent = int(_get(agent, "latent_dim"))
+    _require(latent, dim, "agents.latent_dim", f"must equal the network's embed_dim ({dim})")
+    encoder = {"type": "state", "keys": [k for k, _ in ROBOT_STATES], "n_layers": 1,
+               "hidden_dim": dim}  # fmt: skip
+    return encoder, tuple(ObservationSpec(name=k, shape=(n,)) for k, n in ROBOT_STATES)
 
 
 def _xlstm_backbone(stack: Mapping[str, Any], key: str) -> dict[str, Any]:
@@ -509,7 +549,7 @@ def _normalizer(
 
 
 def _map_weights(
-    run: ReferenceRun, prefix: str, kind: str, cams: list[str], goal: bool
+    run: ReferenceRun, prefix: str, kind: str, cams: list[str], goal: bool, states: bool = False
 ) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """Reference state dict -> this project's names; every key accounted for."""
     out: dict[str, np.ndarray] = {}
@@ -562,6 +602,10 @@ def _map_weights(
         rules.append(("img_encoder.", points))
     goal_w = goal_b = None
     for key, value in run.weights.items():
+        if states and key in ("state_emb.weight", "state_emb.bias"):
+            out[name := f"encoders.{int(goal) + 1}.net.0.{key.rsplit('.', 1)[1]}"] = value
+            mapping[key] = name
+            continue
         if key == "img_encoder._dummy_variable" or key.startswith("state_emb."):
             mapping[key] = "dropped: unused (no robot states; a placeholder parameter)"
             continue
