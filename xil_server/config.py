@@ -315,7 +315,9 @@ class ReferenceDecoderOnlyConfig(Strict):
     ``[time, goal..., Linear(obs)..., Linear(noisy actions)]`` with one learned position
     embedding over goal, obs and action tokens (none on the time token). ``time_embedding``
     "none" is its behaviour-cloning form: no time token, and learned action queries in place of
-    the noisy actions. The backbone is the transformer's (n_heads, causal)."""
+    the noisy actions. The backbone is the transformer's (n_heads, causal), or
+    ``xlstm_large``: then the stack is the reference's xLSTM blocks (RMSNorm, mLSTM layer,
+    RMSNorm, SwiGLU feed-forward; reference.ReferenceXLSTMStack)."""
 
     type: Literal["reference_decoder_only"] = "reference_decoder_only"
     n_layers: int = Field(4, ge=1)

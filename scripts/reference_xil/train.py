@@ -65,6 +65,7 @@ COMBINATIONS: dict[str, tuple[str, str, tuple[int, ...], str]] = {
 FIXTURES = [k for k in COMBINATIONS if "_pointmlp" in k]
 # The reference LiberoDataset's robot_states: these demo keys, concatenated.
 ROBOT_STATES = ("joint_states", "gripper_states")
+STATE_OVERRIDES = ["agents.if_robot_states=true", "obs_tokens=2", "+agents.state_dim=${obs_dim}"]
 IMAGE = 32  # px, the demos' camera size
 SUITE = "libero_object"
 # Fixture files: what a reference run leaves that the importer reads, and the parity record.
@@ -121,8 +122,10 @@ def overrides(name: str, demos: Path) -> list[str]:
         "num_sampling_steps=4",
         *obs,
         *(["xlstm_encoder_blocks=2"] if "_xlstm" in name else []),
-        # one more obs token: the agent's state_emb of robot_states, after the cloud's
-        *(["agents.if_robot_states=true", "obs_tokens=2"] if name.endswith("_states") else []),
+        # one more obs token: the agent's state_emb of robot_states, after the cloud's. Its
+        # width: BesoAgent's state_dim defaults to 7 and beso_agent.yaml sets none, where
+        # LiberoDataset's robot_states are 9 (joint 7 + gripper 2): the run sets it.
+        *(STATE_OVERRIDES if name.endswith("_states") else []),
     ]
 
 

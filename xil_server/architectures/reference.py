@@ -18,7 +18,13 @@ What differs from :class:`~xil_server.architectures.decoder_only.DecoderOnly`:
 (``Noise_EncDec``, forward_type context_token): the same blocks as encoder over
 ``[time, goal..., Linear(obs)..., context token]``, and a decoder of AdaLN blocks over the
 noisy action tokens conditioned on the context token's output (config
-``reference_encoder_decoder``).
+``reference_encoder_decoder``); with ``forward_type: cross_attn`` (``Noise_EncDec`` in that
+form, BC's ``EncDec``) no context token, and decoder blocks that cross-attend to every encoder
+output (:class:`CrossReferenceBlock`).
+
+With the ``xlstm_large`` backbone the decoder-only stack is the reference's
+``xLSTMBlockStack`` (:class:`ReferenceXLSTMStack`: xLSTM 7B's mLSTM blocks, their own RMSNorm
+and feed-forward).
 
 Parameter names follow the reference's, under ``architecture.``, so the importer's weight
 mapping is a rename of prefixes (``time_emb.net`` gathers the three time embeddings).
@@ -136,9 +142,9 @@ class ReferenceMLP(nn.Module):
 
 class ReferenceBlock(nn.Module):
     """RMSNorm -> mixer -> residual, RMSNorm -> SwiGLU MLP -> residual. The mixer is the
-    reference's attention for the transformer backbone, else this project's Mamba or mLSTM
-    mixer (the reference's own Mamba and xLSTM stacks are not this block: runs with them are
-    not imported)."""
+    reference's attention for the transformer backbone, else the backbone's mixer (the
+    reference's xLSTM stack is :class:`ReferenceXLSTMStack`, not this block; its Mamba is not
+    imported)."""
 
     def __init__(self, cfg: _Reference, backbone: BackboneConfig, dim: int) -> None:
         super().__init__()
@@ -257,32 +263,20 @@ class CrossReferenceBlock(ReferenceBlock):
     """The reference's decoder block with cross attention (``use_cross_attention``):
     ``x + attn(ln_1(x))``, ``x + cross_att(ln3(x), context)``, ``x + mlp(ln_2(x))``."""
 
-    def __init__(self, cfg: _Reference, backbone: TransformerConfig, dim: int) -> None:
+    def __init__(self, cfg: _Reference, backbone: BackboneConfig, dim: int) -> None:
         super().__init__(cfg, backbone, dim)
+        if not isinstance(backbone, TransformerConfig):
+            raise ValueError("reference_encoder_decoder: forward_type 'cross_attn' needs the "
+                             "transformer backbone (its cross attention)")  # fmt: skip
         self.cross_att = CrossAttention(dim, backbone.n_heads, backbone.causal, cfg.bias,
                                         cfg.qk_norm)  # fmt: skip
         self.ln3 = ClampedRMSNorm(dim, 1e-6)
 
-    def attend(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+    def conditioned(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """x (B, L, D) attending to the encoder's outputs ``context`` (B, S, D)."""
         x = x + self.attn(self.ln_1(x))
         x = x + self.cross_att(self.ln3(x), context)
         return x + self.mlp(self.ln_2(x))
-
-
-class CrossReferenceStack(nn.Module):
-    """Cross-attention blocks and a final RMSNorm: x (B, L, D), context (B, S, D) -> (B, L, D)."""
-
-    def __init__(self, cfg: _Reference, backbone: TransformerConfig, dim: int, n_layers: int):
-        super().__init__()
-        self.blocks = nn.ModuleList(
-            CrossReferenceBlock(cfg, backbone, dim) for _ in range(n_layers)
-        )
-        self.ln = ClampedRMSNorm(dim, 1e-6)
-
-    def forward(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        for block in self.blocks:
-            x = block.attend(x, context)  # type: ignore[operator]
-        return self.ln(x)
 
 
 class ReferenceStack(nn.Module):
@@ -298,13 +292,20 @@ class ReferenceStack(nn.Module):
 
 
 class ConditionedReferenceStack(nn.Module):
-    """AdaLN blocks and a final RMSNorm: x (B, N, D), condition (B, 1, D) -> (B, N, D)."""
+    """Blocks that read a second input and a final RMSNorm: x (B, N, D) and the AdaLN
+    condition (B, 1, D) (:class:`ConditionedReferenceBlock`), or the encoder's outputs
+    (B, S, D) to attend to (``block`` :class:`CrossReferenceBlock`) -> (B, N, D)."""
 
-    def __init__(self, cfg: _Reference, backbone: BackboneConfig, dim: int, n_layers: int):
+    def __init__(
+        self,
+        cfg: _Reference,
+        backbone: BackboneConfig,
+        dim: int,
+        n_layers: int,
+        block: type[ConditionedReferenceBlock | CrossReferenceBlock] = ConditionedReferenceBlock,
+    ):
         super().__init__()
-        self.blocks = nn.ModuleList(
-            ConditionedReferenceBlock(cfg, backbone, dim) for _ in range(n_layers)
-        )
+        self.blocks = nn.ModuleList(block(cfg, backbone, dim) for _ in range(n_layers))
         self.ln = ClampedRMSNorm(dim, 1e-6)
 
     def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
@@ -481,14 +482,8 @@ class ReferenceEncoderDecoder(_ReferenceTokens):
         self.query_embed = nn.Embedding(chunk, dim) if self.bc else None
         self.context_embed = None if self.cross else nn.Embedding(1, dim)
         self.encoder = ReferenceStack(cfg, backbone, dim, cfg.encoder_layers)
-        self.decoder: nn.Module
-        if self.cross:
-            if not isinstance(backbone, TransformerConfig):
-                raise ValueError("reference_encoder_decoder: forward_type 'cross_attn' needs "
-                                 "the transformer backbone (its cross attention)")  # fmt: skip
-            self.decoder = CrossReferenceStack(cfg, backbone, dim, cfg.decoder_layers)
-        else:
-            self.decoder = ConditionedReferenceStack(cfg, backbone, dim, cfg.decoder_layers)
+        block = CrossReferenceBlock if self.cross else ConditionedReferenceBlock
+        self.decoder = ConditionedReferenceStack(cfg, backbone, dim, cfg.decoder_layers, block)
 
     def denoise(self, context: torch.Tensor, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
         """context (B, N, D), noisy actions (B, Ta, Da), level (B,) -> (B, Ta, Da)."""

@@ -603,8 +603,8 @@ def _map_weights(
     goal_w = goal_b = None
     for key, value in run.weights.items():
         if states and key in ("state_emb.weight", "state_emb.bias"):
-            out[name := f"encoders.{int(goal) + 1}.net.0.{key.rsplit('.', 1)[1]}"] = value
-            mapping[key] = name
+            target = f"encoders.{int(goal) + 1}.net.0.{key.rsplit('.', 1)[1]}"
+            out[target], mapping[key] = value, target
             continue
         if key == "img_encoder._dummy_variable" or key.startswith("state_emb."):
             mapping[key] = "dropped: unused (no robot states; a placeholder parameter)"
