@@ -268,6 +268,7 @@ def _eval_suite(args: argparse.Namespace) -> int:
         init_states=args.init_states,
         horizon=args.horizon,
         image_encoding=_image_encoding(args),
+        layout_shift=args.layout_shift,
     )
     report = evaluate_suite(cfg, progress=not args.quiet)
     _finish_report(args, report, print_suite_summary)
@@ -591,6 +592,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--init-states",
         default="",
         help="--suite: official init states per task, e.g. 0-9 (default all 50)",
+    )
+    p.add_argument(
+        "--layout-shift",
+        default="",
+        metavar="KIND[:SEED]",
+        help="--suite: move the objects of each init state: permute[:SEED] or jitter:R[:SEED] "
+        "(R metres), checked for physical validity (docs/libero.md)",
     )
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed-start", type=int, default=100_000)

@@ -44,6 +44,9 @@ class SuiteConfig(RunOptions):
     horizon: int | None = None  # None: the suite's (ls.HORIZONS)
     # Camera frames on the wire (xil eval --jpeg-quality Q / --png): "" raw, "png", "jpeg:Q".
     image_encoding: str = ""
+    # --layout-shift: "" the official layouts; "permute[:SEED]" or "jitter:R[:SEED]"
+    # (clients.libero.shift), each episode's official init state with its objects moved.
+    layout_shift: str = ""
 
     def client(self) -> PolicyClient:
         return super().client().with_images(self.image_encoding)
@@ -131,6 +134,7 @@ class _TaskEnv:
     states: np.ndarray  # the task's official init states
     objects: tuple[str, ...] = ()  # the task's movable objects (ls.Task.objects)
     slots: tuple[str | None, ...] = ()  # who fills each ``object-slots`` slot this episode
+    layouts: Any = None  # clients.libero.shift.Layouts with a layout shift
 
 
 @dataclass(frozen=True)
@@ -142,6 +146,7 @@ class LiberoSim:
     observations: Observations
     horizon: int
     robot_noise: float = 0.0  # ls.make_env's; 0 here: an official init state sets the arm
+    layout_shift: str = ""  # SuiteConfig's: the official init state's objects moved
 
     def build(self, task: str) -> tuple[Any, ls.Task]:
         """Task ``task``'s LIBERO environment, rendering what ``observations`` asks for."""
@@ -152,12 +157,26 @@ class LiberoSim:
     def make(self, task: str) -> _TaskEnv:
         env, spec = self.build(task)
         env.seed(0)  # as LIBERO's evaluation does; the init state fixes the scene anyway
-        return _TaskEnv(env, spec.init_states(), spec.objects)
+        made = _TaskEnv(env, spec.init_states(), spec.objects)
+        if self.layout_shift:
+            from clients.libero.shift import Layouts, LayoutShift
+
+            made.layouts = Layouts(env, self.suite, spec, LayoutShift.parse(self.layout_shift))
+        return made
+
+    def init_state(self, env: _TaskEnv, episode: Episode) -> np.ndarray:
+        """The flattened MuJoCo state the episode starts from: its official init state, or
+        that state with the objects moved by the layout shift."""
+        assert episode.init_state is not None
+        official = env.states[episode.init_state]
+        if env.layouts is None:
+            return np.asarray(official)
+        return np.asarray(env.layouts.state(episode.init_state, official)[0])
 
     def reset(self, env: _TaskEnv, episode: Episode) -> dict[str, np.ndarray]:
-        assert episode.init_state is not None
+        state = self.init_state(env, episode)  # before reset: a shift searches in the sim
         env.env.reset()
-        obs = env.env.set_init_state(env.states[episode.init_state])
+        obs = env.env.set_init_state(state)
         for _ in range(ls.SETTLE_STEPS):
             obs = env.env.step(np.zeros(ls.ACTION_DIM))[0]
         return self.first(env, obs)
@@ -199,12 +218,16 @@ def evaluate_suite(cfg: SuiteConfig, progress: bool = True) -> dict[str, Any]:
     start = time.perf_counter()
     tasks = cfg.task_list()
     episodes = cfg.episode_list(tasks)
+    if cfg.layout_shift:
+        from clients.libero.shift import LayoutShift
+
+        cfg.layout_shift = LayoutShift.parse(cfg.layout_shift).spec  # refused before any env
     with cfg.client() as client:
         client.wait_ready()
         info = client.info
         observations = observations_for(info, cfg.suite, tasks)
         horizon = cfg.horizon or ls.HORIZONS[cfg.suite]
-        sim = LiberoSim(cfg.suite, observations, horizon)
+        sim = LiberoSim(cfg.suite, observations, horizon, layout_shift=cfg.layout_shift)
         results = run_episodes(client, sim, episodes, cfg, progress)
     rows = per_task(tasks, results)
     for result in results:
@@ -216,6 +239,7 @@ def evaluate_suite(cfg: SuiteConfig, progress: bool = True) -> dict[str, Any]:
         observations,
         start,
         suite=cfg.suite,
+        layout_shift=cfg.layout_shift or None,
         suite_average=float(np.mean([r["success_rate"] for r in rows])),
         horizon=horizon,
         per_task=rows,
@@ -252,6 +276,7 @@ def print_suite_summary(report: dict[str, Any]) -> None:
         [
             ("suite", f"{report['suite']} (horizon {report['horizon']})"),
             ("episodes", str(report["episodes"])),
+            ("layouts", report.get("layout_shift") or "official"),
         ],
         [("suite average", f"{100 * report['suite_average']:.1f} % (mean over tasks)")],
     )
