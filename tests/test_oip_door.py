@@ -390,7 +390,7 @@ REFUSALS = {
     "steps as a string": (_param("denoising_steps", string_param="4"), "INVALID_ARGUMENT", "parameter 'denoising_steps' must be int64_param or uint64_param, got string_param"),
     "negative seed": (_param("seed", int64_param=-1), "INVALID_ARGUMENT", "parameter 'seed' is -1"),
     "instruction as an int": (_param("instruction", int64_param=1), "INVALID_ARGUMENT", "parameter 'instruction' must be string_param"),
-    "unknown parameter": (_param("seeds", int64_param=1), "INVALID_ARGUMENT", "unknown parameter 'seeds'; ModelInfer takes denoising_steps, seed, instruction"),
+    "unknown parameter": (_param("seeds", int64_param=1), "INVALID_ARGUMENT", "unknown parameter 'seeds'; ModelInfer takes denoising_steps, deadline_ms, seed, instruction"),
     "sequence": (_param("sequence_id", int64_param=3), "INVALID_ARGUMENT", "sequences are not supported"),
     "unknown output": (_unknown_output, "INVALID_ARGUMENT", "unknown output 'logits': the model's one output is 'actions'"),
     "input parameters": (_input_parameter, "INVALID_ARGUMENT", "input parameters are not supported ('shared_memory_region'"),

@@ -251,8 +251,14 @@ def record_sessions(
     chunks: dict[int | None, list[np.ndarray]] = defaultdict(list)
     sessions: list[Session] = []
 
-    def session(self: PolicyClient, instruction: str = "", steps: Any = None, seed: Any = None):
-        s = OPEN_SESSION(self, instruction, steps=steps, seed=seed)
+    def session(
+        self: PolicyClient,
+        instruction: str = "",
+        steps: Any = None,
+        seed: Any = None,
+        deadline_ms: Any = None,
+    ):
+        s = OPEN_SESSION(self, instruction, steps=steps, seed=seed, deadline_ms=deadline_ms)
         sessions.append(s)
         step = s.step
 

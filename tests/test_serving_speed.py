@@ -190,6 +190,7 @@ class CountingTensor:
         self.message = message
         self.dtype = message.dtype
         self.shape = message.shape
+        self.encoding = message.encoding
         self.reads = 0
 
     @property

@@ -85,9 +85,11 @@ def test_evaluate_report(shipped_server: str) -> None:
     with PolicyClient(shipped_server) as client:
         alone = [run_episode(client, env, seed, cfg) for seed in (100_010, 100_011)]
     env.close()
+    per_request = ("latencies_ms", "steps_run")  # in the report's statistics, not its rows
     assert report["per_episode"] == [
-        {k: v for k, v in e.items() if k != "latencies_ms"} for e in alone
+        {k: v for k, v in e.items() if k not in per_request} for e in alone
     ]
+    assert report["steps_run"] == {"mean": 4.0, "min": 4, "max": 4}  # the model's default
     lengths = [e["length"] for e in alone]
     assert report["requests"] == sum(-(-n // 5) for n in lengths)
     assert report["mean_episode_length"] == np.mean(lengths)
