@@ -245,10 +245,13 @@ def fixture(reference: Path, name: str, demos: Path, run: Path) -> dict[str, Any
     agent.load_pretrained_model(str(run))
     agent.load_model_scaler(str(run))
     agent.eval()
-    import pickle  # the reference venv reading its own suite file, as its dataset does
+    # The suite file through this project's allowlisting unpickler, as `xil import-xil` reads
+    # it (appended to the path, so nothing of the reference is shadowed); it builds the same
+    # torch tensors, and no pickle runs code.
+    sys.path.append(str(Path(__file__).resolve().parents[2]))
+    from xil_server.importers import safe_pickle
 
-    with open(run / "task_embeddings" / f"{SUITE}.pkl", "rb") as f:
-        tasks = pickle.load(f)
+    tasks = safe_pickle.load(run / "task_embeddings" / f"{SUITE}.pkl")
     task = next((demos / SUITE).glob("*_demo.hdf5")).name[: -len("_demo.hdf5")]
     lang = tasks[task].float()  # (1, 512)
     images = observations(demos, (0, 20), COMBINATIONS[name][3], name.endswith("_states"))
